@@ -1,0 +1,113 @@
+"""The embedded default: procedural textured rooms and a small NeRF-Det that trains on 2 CPU cores.
+
+Train + evaluate:  python train.py                    (this config, workdir runs/synthetic)
+                   python train.py --config=configs/synthetic.py:baseline   (no NeRF branch, same budget)
+Tests:             --config=configs/synthetic.py:tiny  (a few seconds a step)
+Evaluate:          python eval.py --ckpt=runs/synthetic
+
+The rooms are generated on first use into `data.root` (a cache folder) and prepared into `data.data_dir`.
+Every field is documented in `nerfdet_jax/config_defaults.py`.
+"""
+
+import os
+
+import ml_collections
+
+from nerfdet_jax.config_defaults import COMMON_VARIANTS, apply_common_variant, base_config
+
+# Furniture classes of the generator, with the NYU40 ids the ScanNet reader maps (so one reader serves both).
+SYNTHETIC_CLASSES = ('cabinet', 'bed', 'chair', 'sofa', 'table', 'bookshelf', 'desk')
+SYNTHETIC_NYU40_IDS = (3, 4, 5, 6, 7, 10, 14)
+
+
+def _cache_dir() -> str:
+  return os.path.join(os.environ.get('XDG_CACHE_HOME', os.path.expanduser('~/.cache')), 'nerfdet_jax')
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+  c = base_config()
+  d, m, n, h, o, t = c.data, c.model, c.nerf, c.head, c.optim, c.train
+  d.name = 'synthetic_rooms'
+  d.root = os.path.join(_cache_dir(), 'synthetic', 'default')
+  d.data_dir = os.path.join(_cache_dir(), 'tfds')
+  d.class_names = SYNTHETIC_CLASSES
+  d.nyu40_ids = SYNTHETIC_NYU40_IDS
+  d.image_size = (120, 160)
+  d.train_n_images = 12                 # 10 sources + 2 NeRF targets
+  d.train_target_views = 2
+  d.eval_n_images = 21                  # 20 sources + 1 target
+  d.eval_target_views = 1
+  d.max_boxes = 16
+  d.use_depth = True                    # the generator writes exact depth; only read when supervised
+  d.repeat = 1
+  d.synthetic.num_train_scenes = 96
+  d.synthetic.num_val_scenes = 24
+  d.synthetic.frames_per_scene = 40
+  d.synthetic.render_size = (240, 320)
+
+  m.backbone.depth = 18
+  m.fpn_channels = 64
+  m.n_voxels = (32, 32, 12)
+  m.voxel_size = (0.2, 0.2, 0.25)       # 6.4 x 6.4 x 3.0 m around (0, 0, 0.5)
+  m.neck_channels = 64
+
+  n.feature_channels = 16
+  n.mlp_width = 64
+  n.color_width = 32
+  n.n_rays = 512
+  n.n_samples = 32
+
+  h.n_classes = len(SYNTHETIC_CLASSES)
+  h.nms_pre = 500
+  h.max_outputs = 200
+
+  o.lr = 1e-3
+  o.epochs = 12
+  t.log_every = 20
+  t.checkpoint_every = 200
+  t.eval_every_epochs = 4
+
+  for variant in filter(None, (arg or '').split(',')):
+    variant = variant.strip()
+    if apply_common_variant(c, variant):
+      continue
+    if variant == 'tiny':
+      _tiny(c)
+    else:
+      raise ValueError(f'Unknown variant {variant!r} of configs/synthetic.py; known: '
+                       f'{", ".join(COMMON_VARIANTS + ("tiny",))} (comma-separated).')
+  c.lock()
+  return c
+
+
+def _tiny(c: ml_collections.ConfigDict) -> None:
+  """Seconds per step on 2 cores, every code path on: for tests and smoke runs."""
+  d, m, n, h, o, t = c.data, c.model, c.nerf, c.head, c.optim, c.train
+  d.root = os.path.join(_cache_dir(), 'synthetic', 'tiny')
+  d.image_size = (48, 64)
+  d.train_n_images = 5
+  d.train_target_views = 1
+  d.eval_n_images = 5
+  d.eval_target_views = 1
+  d.max_boxes = 12
+  d.worker_count = 0
+  d.synthetic.num_train_scenes = 4
+  d.synthetic.num_val_scenes = 2
+  d.synthetic.frames_per_scene = 8
+  d.synthetic.render_size = (96, 128)
+  m.fpn_channels = 16
+  m.n_voxels = (16, 16, 8)
+  m.voxel_size = (0.4, 0.4, 0.4)
+  m.neck_channels = 16
+  n.feature_channels = 8
+  n.mlp_width = 32
+  n.color_width = 16
+  n.n_rays = 64
+  n.n_samples = 16
+  n.render_chunk = 256
+  h.nms_pre = 100
+  h.max_outputs = 50
+  o.epochs = 2
+  t.log_every = 1
+  t.checkpoint_every = 2
+  t.eval_every_epochs = 0

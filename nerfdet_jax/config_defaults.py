@@ -1,0 +1,161 @@
+"""The full config tree with the defaults of the original's released R50 low-res ScanNet recipe.
+
+`configs/scannet.py` and `configs/synthetic.py` start from `base_config()`; every field is documented here once.
+The numbers follow the original's `configs/nerfdet/nerfdet_res50_2x_low_res.py` unless a comment says otherwise.
+"""
+
+import ml_collections
+
+SCANNET_CLASSES = (
+    'cabinet', 'bed', 'chair', 'sofa', 'table', 'door', 'window', 'bookshelf', 'picture', 'counter', 'desk',
+    'curtain', 'refrigerator', 'showercurtrain', 'toilet', 'sink', 'bathtub', 'garbagebin')
+# NYU40 ids of the 18 benchmark classes, in label order.
+SCANNET_NYU40_IDS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39)
+
+
+def base_config() -> ml_collections.ConfigDict:
+  """The full config tree with the released R50 low-res values. Other configs start from this."""
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+
+  # ------------------------------------------------------------------ data
+  c.data = d = ml_collections.ConfigDict()
+  d.name = 'scannet_multiview'          # TFDS builder: 'scannet_multiview' or 'synthetic_rooms'
+  d.root = ''                           # folder in ScanNet posed-images layout (for prepare / --scene)
+  d.data_dir = '~/tensorflow_datasets'  # where the prepared TFDS (array_record) data lives
+  d.class_names = SCANNET_CLASSES
+  d.nyu40_ids = SCANNET_NYU40_IDS       # label i <- NYU40 id nyu40_ids[i]; other ids are dropped
+  d.train_split = 'train'
+  d.val_split = 'validation'
+  d.image_size = (240, 320)             # (H, W) after keep-ratio resize + zero pad
+  d.train_n_images = 50                 # frames drawn per scene in training
+  d.train_target_views = 10             # of those, NeRF targets (removed from the sources) -> 40 sources
+  d.eval_n_images = 101                 # frames drawn per scene at evaluation
+  d.eval_target_views = 1               # -> 100 sources
+  d.eval_seed = 0                       # evaluation views are drawn from fold(eval_seed, scene) every run
+  d.origin = (0.0, 0.0, 0.5)            # voxel-grid centre, ScanNet axis-aligned frame, metres
+  d.origin_shift_std = (0.7, 0.7, 0.0)  # training-time N(0, std) shift of the origin (RandomShiftOrigin)
+  d.max_boxes = 64                      # boxes padded to this many (ScanNet val max is 55 in 18 classes)
+  d.use_depth = False                   # load target-view depth (needed by nerf.depth_supervision)
+  d.repeat = 6                          # RepeatDataset(times=6): one "epoch" is 6 passes over the scenes
+  d.worker_count = 2                    # grain worker processes (0 = in the main process)
+  d.worker_buffer_size = 2
+  d.shuffle = True
+  # Procedural rooms (data.name = 'synthetic_rooms'); ignored for ScanNet.
+  d.synthetic = ml_collections.ConfigDict()
+  d.synthetic.num_train_scenes = 96
+  d.synthetic.num_val_scenes = 24
+  d.synthetic.frames_per_scene = 40
+  d.synthetic.render_size = (240, 320)  # (H, W) of the written jpg / png frames
+  d.synthetic.min_objects = 3
+  d.synthetic.max_objects = 10
+  d.synthetic.seed = 0
+
+  # ------------------------------------------------------------------ model
+  c.model = m = ml_collections.ConfigDict()
+  m.dtype = 'float32'                   # 'float32' or 'bfloat16' for backbone, FPN and 3D convolutions
+  m.backbone = ml_collections.ConfigDict()
+  m.backbone.depth = 50                 # ResNet 18 / 34 / 50 / 101
+  m.backbone.frozen_stages = 1          # stem + layer1 frozen; every backbone BatchNorm frozen (eval mode)
+  m.backbone.pretrained = ''            # a torchvision / timm ResNet .safetensors file; '' = random init
+  m.fpn_channels = 256                  # P2 channels (only P2, stride 4, is computed)
+  m.feature_stride = 4
+  m.n_voxels = (40, 40, 16)
+  m.voxel_size = (0.16, 0.16, 0.2)      # metres
+  m.neck_channels = 128                 # FastIndoorImVoxelNeck out_channels
+  m.neck_blocks = (1, 1, 1)
+  m.conv3d_impl = 'auto'                # 'auto' | 'xla' | 'slices' | 'im2col' (all exactly equal in value)
+  m.lift_remat = True                   # jax.checkpoint on the per-view lifting body
+  m.use_opacity = True                  # G-MLP opacity weighting of the volume (off in the baseline)
+
+  # ------------------------------------------------------------------ NeRF branch / shared G-MLP
+  c.nerf = n = ml_collections.ConfigDict()
+  n.enabled = True                      # NeRF rendering loss in training (off in the baseline)
+  n.feature_channels = 32               # `mapping`: Linear(fpn_channels -> 32)
+  n.mlp_width = 256
+  n.mlp_depth = 4                       # skip concat after the last trunk layer -> 256 + 133 = 389
+  n.pe_freqs = 10                       # positional encoding of world points, no pi factor
+  n.dir_freqs = 4                       # encoding of the (unnormalised) ray direction
+  n.color_width = 128
+  n.n_rays = 2048
+  n.n_samples = 64
+  n.near = 0.2
+  n.far = 8.0
+  n.margin = 10                         # pixels excluded at each image border when drawing rays
+  n.min_views = 2                       # a sample is observed if >= this many source views see it
+  n.min_observed_samples = 9            # a ray enters the loss if >= this many samples are observed (> 8)
+  n.depth_supervision = False
+  n.photometric_weight = 1.0
+  n.depth_weight = 1.0
+  n.render_chunk = 2048                 # rays per chunk when rendering whole images at evaluation
+
+  # ------------------------------------------------------------------ detection head
+  c.head = h = ml_collections.ConfigDict()
+  h.n_classes = len(SCANNET_CLASSES)
+  h.limit = 27                          # level choice: coarsest level with >= 27 interior locations
+  h.centerness_topk = 18
+  h.focal_alpha = 0.25
+  h.focal_gamma = 2.0
+  h.cls_weight = 1.0
+  h.centerness_weight = 1.0
+  h.bbox_weight = 1.0
+  h.nms_pre = 1000                      # top locations per level before NMS
+  h.score_thr = 0.01
+  h.iou_thr = 0.25                      # class-aware axis-aligned NMS
+  h.max_outputs = 1000                  # fixed-size NMS output (valid mask marks the real ones)
+
+  # ------------------------------------------------------------------ optimiser
+  c.optim = o = ml_collections.ConfigDict()
+  o.lr = 2e-4
+  o.weight_decay = 1e-4
+  o.backbone_lr_mult = 0.1
+  o.b1 = 0.9
+  o.b2 = 0.999
+  o.eps = 1e-8
+  o.grad_clip_norm = 35.0
+  o.epochs = 12
+  o.decay_epochs = (8, 11)
+  o.decay_factor = 0.1
+  o.warmup_steps = 0
+
+  # ------------------------------------------------------------------ training loop
+  c.train = t = ml_collections.ConfigDict()
+  t.scenes_per_device = 1
+  t.num_steps = -1                      # -1: derived from optim.epochs, data.repeat, dataset size, global batch
+  t.log_every = 50
+  t.checkpoint_every = 1000
+  t.keep_checkpoints = 3
+  t.eval_every_epochs = 1               # periodic evaluation; 0 = only at the end
+  t.eval_max_scenes = -1                # -1: the whole validation split
+  t.coordinator_address = ''            # multi-host: 'host:port' (or set JAX_COORDINATOR_ADDRESS)
+  t.num_processes = 1
+  t.process_id = 0
+
+  # ------------------------------------------------------------------ evaluation
+  c.eval = e = ml_collections.ConfigDict()
+  e.iou_thresholds = (0.25, 0.5)
+  e.max_scenes = -1
+  e.nvs = False
+  e.nvs_views = 1                       # held-out target views rendered per scene with --nvs
+  e.visualize = 0                       # scenes drawn with --visualize
+  e.center_grid = 'none'                # 'none' | 'cameras' | 'depth': place the grid on a custom capture
+  return c
+
+
+def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
+  """Applies a variant shared by every dataset config in place; returns False if `variant` is not one of them."""
+  if variant == 'depth':
+    c.data.use_depth = True
+    c.nerf.depth_supervision = True
+  elif variant == 'baseline':
+    # ImVoxelNet-style: no NeRF branch and no opacity weighting (the G-MLP is then unused).
+    c.nerf.enabled = False
+    c.model.use_opacity = False
+  elif variant == 'bf16':
+    c.model.dtype = 'bfloat16'
+  else:
+    return False
+  return True
+
+
+COMMON_VARIANTS = ('depth', 'baseline', 'bf16')

@@ -1,0 +1,21 @@
+"""Test set-up: 2 host CPU devices per test process, set before JAX is imported anywhere."""
+
+import os
+
+os.environ.setdefault('JAX_PLATFORMS', 'cpu')
+_flag = '--xla_force_host_platform_device_count=2'
+if _flag not in os.environ.get('XLA_FLAGS', ''):
+  os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + ' ' + _flag).strip()
+
+import pathlib  # noqa: E402
+
+import pytest  # noqa: E402
+
+TESTS_DIR = pathlib.Path(__file__).parent
+SCANNET_MINI = TESTS_DIR / 'data' / 'scannet_real_mini'
+
+
+@pytest.fixture(scope='session')
+def scannet_mini_root() -> pathlib.Path:
+  """The real 3-frame ScanNet sample (scene0000_00) in the posed-images layout; see its SOURCE.md."""
+  return SCANNET_MINI
