@@ -1,0 +1,189 @@
+"""TFDS builders `scannet_multiview` and `synthetic_rooms`: one array_record example per scene, no TensorFlow.
+
+An example holds a scene as stored: the encoded jpg bytes of every usable frame (not re-encoded), the png depth
+bytes (b'' where missing), the aligned cam2world poses, the intrinsics and every box with its NYU40 id; the class
+mapping (config.data.nyu40_ids) is applied by the pipeline, so one prepared dataset serves any class subset.
+Frames are decoded only when the pipeline draws them.
+
+Examples keep the order of the split list (`disable_shuffling`), and the dataset metadata (`metadata.json`) lists,
+per split, each scene's id, usable frame count and box NYU40 ids, so the pipeline can drop box-less scenes and
+check frame counts without reading any frame.
+
+TFDS writes into an `incomplete.*` folder and renames it when every split is written, so an interrupted
+preparation leaves nothing that looks prepared. Reading uses `tfds.builder_from_directory(...).as_data_source`,
+which needs neither TensorFlow nor this module's classes.
+
+  python -m nerfdet_jax.data.prepare scannet --src=/data/scannet --data_dir=~/tensorflow_datasets
+  python -m nerfdet_jax.data.prepare synthetic --config=configs/synthetic.py
+"""
+
+import fcntl
+import logging
+import os
+
+import numpy as np
+import tensorflow_datasets as tfds
+from etils import epath
+
+from nerfdet_jax.data import scannet
+from nerfdet_jax.data import synthetic
+
+log = logging.getLogger(__name__)
+
+DATASET_VERSION = '1.0.0'
+NAMES = ('scannet_multiview', 'synthetic_rooms')
+
+
+def scene_features() -> tfds.features.FeaturesDict:
+  """Features of one scene example (F frames, K boxes)."""
+  return tfds.features.FeaturesDict({
+      'scene_id': tfds.features.Text(),
+      'frame_names': tfds.features.Sequence(tfds.features.Text()),
+      'frames': tfds.features.Sequence(tfds.features.Tensor(shape=(), dtype=np.object_)),  # jpg bytes
+      'depth': tfds.features.Sequence(tfds.features.Tensor(shape=(), dtype=np.object_)),   # png bytes or b''
+      # Raw bytes: tf.train.Example float lists would round poses to float32.
+      'cam2world': tfds.features.Tensor(shape=(None, 4, 4), dtype=np.float64, encoding=tfds.features.Encoding.BYTES),
+      'intrinsics': tfds.features.Tensor(shape=(3, 3), dtype=np.float64, encoding=tfds.features.Encoding.BYTES),
+      'boxes': tfds.features.Tensor(shape=(None, 6), dtype=np.float32),
+      'box_nyu40_ids': tfds.features.Tensor(shape=(None,), dtype=np.int32),
+  })
+
+
+class ScannetMultiview(tfds.core.GeneratorBasedBuilder):
+  """ScanNet v2 posed images (the ImVoxelNet / mmdetection3d export), read from `manual_dir`."""
+
+  name = 'scannet_multiview'
+  VERSION = tfds.core.Version(DATASET_VERSION)
+  RELEASE_NOTES = {DATASET_VERSION: 'One example per scene: encoded frames, aligned poses, intrinsics, boxes.'}
+  BUILDER_CONFIGS = [tfds.core.BuilderConfig(name='default')]
+  MANUAL_DOWNLOAD_INSTRUCTIONS = f'Put ScanNet in {scannet.LAYOUT_HELP}\nand pass that folder as manual_dir.'
+
+  @tfds.core.utils.classproperty
+  @classmethod
+  def code_path(cls) -> epath.Path:
+    # TFDS infers this through importlib_resources, which it does not install; our builders have no checksums.
+    return epath.Path(__file__)
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    return tfds.core.DatasetInfo(
+        builder=self, description=self.__doc__, features=scene_features(), disable_shuffling=True,
+        metadata=tfds.core.MetadataDict(), homepage='http://www.scan-net.org/')
+
+  def _split_generators(self, dl_manager):
+    root = scannet.check_root(dl_manager.manual_dir)
+    splits = scannet.available_splits(root)
+    if 'validation' not in splits:
+      log.warning('%s has no %s: the prepared dataset will have no validation split.',
+                  os.path.join(root, 'meta_data'), scannet.SPLIT_FILES['validation'])
+    self.info.metadata['source'] = root
+    self.info.metadata['scenes'] = {}
+    return {split: self._generate_examples(root, split) for split in splits}
+
+  def _generate_examples(self, root: str, split: str):
+    # Filled while generating (metadata is written after every split): scene order = example order.
+    scenes = self.info.metadata['scenes'].setdefault(split, [])
+    for index, scene_id in enumerate(scannet.list_scenes(root, split)):
+      record = scannet.read_scene(root, scene_id, nyu40_ids=None)
+      scenes.append({'scene_id': scene_id, 'num_frames': len(record.frames),
+                     'box_nyu40_ids': [int(n) for n in record.box_nyu40_ids]})
+      yield f'{index:06d}', {
+          'scene_id': scene_id, 'frame_names': record.frame_names, 'frames': record.frames,
+          'depth': record.depth, 'cam2world': record.cam2world, 'intrinsics': record.intrinsics,
+          'boxes': record.boxes, 'box_nyu40_ids': record.box_nyu40_ids}
+
+
+class SyntheticRooms(ScannetMultiview):
+  """The procedural rooms of `data/synthetic.py`, prepared from their generated folder (`manual_dir`).
+
+  The builder config is named after the generator settings, so rooms of other settings never share a folder.
+  """
+
+  name = 'synthetic_rooms'
+  BUILDER_CONFIGS = []
+  MANUAL_DOWNLOAD_INSTRUCTIONS = 'Generated by nerfdet_jax.data.synthetic.ensure_dataset(config.data).'
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    return tfds.core.DatasetInfo(
+        builder=self, description=self.__doc__, features=scene_features(), disable_shuffling=True,
+        metadata=tfds.core.MetadataDict())
+
+
+def synthetic_config_name(data_config) -> str:
+  """The builder config name of the synthetic rooms: the generator settings, spelled out."""
+  s = synthetic.generator_settings(data_config)
+  height, width = s['render_size']
+  return (f'v{s["version"]}_n{s["num_train_scenes"]}-{s["num_val_scenes"]}_f{s["frames_per_scene"]}_'
+          f'{height}x{width}_o{s["min_objects"]}-{s["max_objects"]}_s{s["seed"]}')
+
+
+def _config_name(data_config) -> str:
+  if data_config.name == 'synthetic_rooms':
+    return synthetic_config_name(data_config)
+  if data_config.name == 'scannet_multiview':
+    return 'default'
+  raise ValueError(f'config.data.name is {data_config.name!r}; known datasets: {", ".join(NAMES)}.')
+
+
+def dataset_dir(data_config) -> str:
+  """The folder of the prepared dataset: <data_dir>/<name>/<config>/<version>."""
+  data_dir = os.path.abspath(os.path.expanduser(str(data_config.data_dir)))
+  return os.path.join(data_dir, data_config.name, _config_name(data_config), DATASET_VERSION)
+
+
+def is_prepared(path: str) -> bool:
+  return os.path.exists(os.path.join(path, 'dataset_info.json'))
+
+
+def _prepare(builder_class, config_name: str, source_root: str, data_dir: str) -> str:
+  known = {c.name for c in builder_class.BUILDER_CONFIGS}
+  config = config_name if config_name in known else tfds.core.BuilderConfig(name=config_name)
+  builder = builder_class(data_dir=os.path.abspath(os.path.expanduser(data_dir)), config=config,
+                          file_format='array_record')
+  builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=source_root))
+  return str(builder.data_dir)
+
+
+def prepare_scannet(src: str, data_dir: str) -> str:
+  """Prepares `scannet_multiview` from a ScanNet posed-images folder; returns the dataset folder."""
+  return _prepare(ScannetMultiview, 'default', scannet.check_root(src), data_dir)
+
+
+def prepare_synthetic(data_config, *, progress: bool = True) -> str:
+  """Generates the synthetic rooms into config.data.root if needed, then prepares them; returns the folder."""
+  root = synthetic.ensure_dataset(data_config, progress=progress)
+  return _prepare(SyntheticRooms, synthetic_config_name(data_config), root, str(data_config.data_dir))
+
+
+def ensure_prepared(data_config, *, progress: bool = True) -> str:
+  """The prepared dataset folder of `config.data`; the synthetic rooms are generated and prepared on first use.
+
+  A missing ScanNet preparation raises FileNotFoundError with the command that prepares it.
+  """
+  path = dataset_dir(data_config)
+  if is_prepared(path):
+    return path
+  if data_config.name == 'synthetic_rooms':
+    # Several processes of one run may get here at once: the first prepares, the others wait and reuse it.
+    lock_path = os.path.join(os.path.dirname(os.path.dirname(path)), '.prepare.lock')
+    os.makedirs(os.path.dirname(lock_path), exist_ok=True)
+    with open(lock_path, 'w') as lock:
+      fcntl.flock(lock, fcntl.LOCK_EX)
+      try:
+        return path if is_prepared(path) else prepare_synthetic(data_config, progress=progress)
+      finally:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+  src = str(data_config.root) or '<folder in the ScanNet posed-images layout>'
+  raise FileNotFoundError(
+      f'No prepared {data_config.name} dataset in {path}. Prepare it once with\n'
+      f'  python -m nerfdet_jax.data.prepare scannet --src={src} --data_dir={data_config.data_dir}\n'
+      f'where the source folder is in {scannet.LAYOUT_HELP}')
+
+
+def load_metadata(path: str) -> dict:
+  """The metadata of a prepared dataset folder: {'scenes': {split: [{scene_id, num_frames, box_nyu40_ids}]}}."""
+  builder = tfds.builder_from_directory(path)
+  metadata = dict(builder.info.metadata or {})
+  if 'scenes' not in metadata:
+    raise ValueError(f'{path} was not prepared by nerfdet_jax.data.builders (no scene list in its metadata); '
+                     'delete it and prepare it again.')
+  return metadata

@@ -1,0 +1,50 @@
+"""Prepares a dataset once (TFDS array_record shards; no TensorFlow needed).
+
+  python -m nerfdet_jax.data.prepare scannet --src=/data/scannet --data_dir=~/tensorflow_datasets
+  python -m nerfdet_jax.data.prepare synthetic --config=configs/synthetic.py
+  python -m nerfdet_jax.data.prepare synthetic --config=configs/synthetic.py:tiny --config.data.root=/tmp/rooms
+
+`scannet` reads a folder in the ScanNet posed-images layout (README, "Preparing ScanNet") and writes
+<data_dir>/scannet_multiview/default/1.0.0. `synthetic` generates the procedural rooms into config.data.root if
+they are not there, then writes them under config.data.data_dir. Preparing an already prepared dataset does
+nothing; an interrupted run leaves no partial output (TFDS writes to a temporary folder and renames it).
+"""
+
+import os
+
+from absl import app
+from absl import flags
+from ml_collections import config_flags
+
+from nerfdet_jax import config_utils
+
+_CONFIG = config_flags.DEFINE_config_file(
+    'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'),
+    'Config file, path[:variant,...] (synthetic: uses config.data).', lock_config=True)
+_SRC = flags.DEFINE_string('src', None, 'scannet: the folder in the ScanNet posed-images layout.')
+_DATA_DIR = flags.DEFINE_string('data_dir', None, 'Where the prepared dataset goes (default: config.data.data_dir '
+                                'for synthetic, ~/tensorflow_datasets for scannet).')
+
+_USAGE = 'usage: python -m nerfdet_jax.data.prepare {scannet --src=DIR [--data_dir=DIR] | synthetic [--config=...]}'
+
+
+def main(argv):
+  from nerfdet_jax.data import builders  # pylint: disable=import-outside-toplevel
+  if len(argv) != 2 or argv[1] not in ('scannet', 'synthetic'):
+    raise app.UsageError(_USAGE)
+  if argv[1] == 'scannet':
+    if not _SRC.value:
+      raise app.UsageError('prepare scannet needs --src=<folder in the ScanNet posed-images layout>.\n' + _USAGE)
+    path = builders.prepare_scannet(_SRC.value, _DATA_DIR.value or '~/tensorflow_datasets')
+  else:
+    config = _CONFIG.value
+    if config.data.name != 'synthetic_rooms':
+      raise app.UsageError(f'prepare synthetic needs a synthetic_rooms config; {config.data.name!r} is not.')
+    if _DATA_DIR.value:
+      config.data.data_dir = _DATA_DIR.value
+    path = builders.prepare_synthetic(config.data)
+  print(f'Prepared: {path}')
+
+
+if __name__ == '__main__':
+  app.run(main)
