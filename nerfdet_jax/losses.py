@@ -1,0 +1,152 @@
+"""Loss terms: the head's focal / centerness / IoU losses and the NeRF branch's photometric / depth losses.
+
+Element-wise losses return per-element values; the reductions follow the original (mmdet's `avg_factor`
+semantics: a masked sum divided by a normaliser). All functions are pure jnp, jittable and differentiable.
+"""
+
+import jax
+import jax.numpy as jnp
+
+from nerfdet_jax import boxes as boxes_lib
+
+Array = jax.Array
+
+
+def sigmoid_focal_loss(logits: Array, labels: Array, alpha: float = 0.25, gamma: float = 2.0,
+                       weights: Array | None = None) -> Array:
+  """Element-wise sigmoid focal loss with mmcv's `sigmoid_focal_loss` semantics.
+
+  For class c of location n with p = sigmoid(logit): -alpha (1 - p)^gamma log(p) when labels[n] == c, else
+  -(1 - alpha) p^gamma log(1 - p). A label of -1 (or any value outside [0, K)) makes every class negative.
+  Logs come from log_sigmoid, so large logits stay finite (mmcv instead floors p at FLT_MIN inside the log).
+
+  Args:
+    logits: [N, K] class logits.
+    labels: [N] int, -1 = background.
+    alpha, gamma: focal parameters.
+    weights: optional [N] per-location weights (multiplied into every class of the location).
+
+  Returns:
+    [N, K] float32 loss values.
+  """
+  logits = logits.astype(jnp.float32)
+  num_classes = logits.shape[-1]
+  positive = labels[:, None] == jnp.arange(num_classes)[None, :]
+  prob = jax.nn.sigmoid(logits)
+  positive_loss = -alpha * jnp.power(jax.nn.sigmoid(-logits), gamma) * jax.nn.log_sigmoid(logits)
+  negative_loss = -(1.0 - alpha) * jnp.power(prob, gamma) * jax.nn.log_sigmoid(-logits)
+  loss = jnp.where(positive, positive_loss, negative_loss)
+  if weights is not None:
+    loss = loss * jnp.asarray(weights, jnp.float32)[:, None]
+  return loss
+
+
+focal_loss = sigmoid_focal_loss
+
+
+def centerness_loss(logits: Array, targets: Array) -> Array:
+  """Element-wise binary cross-entropy with logits (the original's `CrossEntropyLoss(use_sigmoid=True)`).
+
+  Args:
+    logits: [N] centerness logits.
+    targets: [N] centerness targets in [0, 1].
+
+  Returns:
+    [N] float32: max(x, 0) - x t + log(1 + exp(-|x|)).
+  """
+  logits = logits.astype(jnp.float32)
+  targets = targets.astype(jnp.float32)
+  return jnp.maximum(logits, 0.0) - logits * targets + jnp.log1p(jnp.exp(-jnp.abs(logits)))
+
+
+def axis_aligned_iou_loss(pred: Array, target: Array) -> Array:
+  """1 - IoU of paired axis-aligned boxes given as MIN / MAX CORNERS (the original's `AxisAlignedIoULoss`).
+
+  Args:
+    pred: [N, 6] (x0, y0, z0, x1, y1, z1) world metres.
+    target: [N, 6] same layout.
+
+  Returns:
+    [N] 1 - overlap / max(union, 1e-6). Gradients are finite for disjoint, touching and zero-volume boxes.
+  """
+  return 1.0 - boxes_lib.axis_aligned_iou_corners(pred.astype(jnp.float32), target.astype(jnp.float32))
+
+
+def detection_losses(cls_logits: Array, ctr_logits: Array, distances: Array, points: Array,
+                     targets: dict[str, Array], valid: Array, *, alpha: float = 0.25, gamma: float = 2.0,
+                     axis_name: str | None = None) -> dict[str, Array]:
+  """The head's three losses for ONE scene (the original's `_loss_single`), all levels concatenated.
+
+  positives = (label >= 0) & valid; n_pos = max(mean over devices of the positive count, 1).
+    cls = sum over valid locations of the focal loss / n_pos;
+    centerness = sum over positives of BCE(ctr_logit, centerness target) / n_pos;
+    bbox = sum over positives of centerness target * (1 - IoU(point -/+ distances, box target))
+           / max(sum over positives of centerness targets, 1e-6).
+  With no positives centerness and bbox are 0 (the original returns `pos_preds.sum()`, a zero), and cls still
+  counts every valid location as negative, divided by n_pos = 1 (or the devices' mean).
+
+  Args:
+    cls_logits: [N, K] class logits.
+    ctr_logits: [N] centerness logits.
+    distances: [N, 6] positive face distances (dx_min, dx_max, dy_min, dy_max, dz_min, dz_max), metres.
+    points: [N, 3] location coordinates, world metres.
+    targets: `targets.assign_targets` output (labels [N], centerness [N], box_targets [N, 6] min / max corners).
+    valid: [N] bool, locations seen by the cameras.
+    alpha, gamma: focal parameters.
+    axis_name: mesh axis to average the positive count over (call inside shard_map); None = this scene only.
+
+  Returns:
+    dict of scalars: cls, centerness, bbox, n_pos (the normaliser used, float32, no gradient).
+  """
+  labels = targets['labels']
+  valid = jnp.asarray(valid, bool)
+  positive = (labels >= 0) & valid
+  n_pos = jnp.sum(positive).astype(jnp.float32)
+  if axis_name is not None:
+    n_pos = jax.lax.pmean(n_pos, axis_name)
+  n_pos = jax.lax.stop_gradient(jnp.maximum(n_pos, 1.0))
+
+  focal = sigmoid_focal_loss(cls_logits, labels, alpha, gamma)
+  cls = jnp.sum(jnp.where(valid[:, None], focal, 0.0)) / n_pos
+
+  ctr_target = jnp.where(positive, targets['centerness'].astype(jnp.float32), 0.0)
+  ctr = jnp.sum(jnp.where(positive, centerness_loss(ctr_logits, ctr_target), 0.0)) / n_pos
+
+  pred_corners = boxes_lib.decode_distances(points.astype(jnp.float32), distances.astype(jnp.float32)[:, :6])
+  iou_loss = axis_aligned_iou_loss(pred_corners, targets['box_targets'])
+  bbox = jnp.sum(jnp.where(positive, ctr_target * iou_loss, 0.0)) / jnp.maximum(jnp.sum(ctr_target), 1e-6)
+  return {'cls': cls, 'centerness': ctr, 'bbox': bbox, 'n_pos': n_pos}
+
+
+def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array) -> Array:
+  """Masked photometric L2 of the NeRF branch: sum_r m_r ||pred_r - gt_r||^2 / (sum_r m_r + 1e-6).
+
+  Args:
+    pred_rgb: [R, 3] rendered colours in [0, 1].
+    target_rgb: [R, 3] target colours in [0, 1].
+    mask: [R] bool / float ray mask.
+
+  Returns:
+    scalar float32; the squared error is summed over the 3 channels (the original's per-ray L2); 0 when every
+    ray is masked.
+  """
+  weight = jnp.asarray(mask, jnp.float32)
+  squared = jnp.sum(jnp.square(pred_rgb.astype(jnp.float32) - target_rgb.astype(jnp.float32)), axis=-1)
+  # where, not a product: a non-finite colour on a masked ray must not reach the sum.
+  return jnp.sum(jnp.where(weight > 0, weight * squared, 0.0)) / (jnp.sum(weight) + 1e-6)
+
+
+def depth_loss(pred_depth: Array, target_depth: Array, mask: Array) -> Array:
+  """Masked L1 depth loss: sum_r m_r |pred_r - gt_r| / (sum_r m_r + 1e-6).
+
+  Args:
+    pred_depth: [R] rendered depth, metres (camera z).
+    target_depth: [R] sensor depth, metres.
+    mask: [R] bool / float; should already exclude target_depth <= 0 (missing depth).
+
+  Returns:
+    scalar float32; 0 when every ray is masked.
+  """
+  weight = jnp.asarray(mask, jnp.float32)
+  error = jnp.abs(pred_depth.astype(jnp.float32) - target_depth.astype(jnp.float32))
+  return jnp.sum(jnp.where(weight > 0, weight * error, 0.0)) / (jnp.sum(weight) + 1e-6)
