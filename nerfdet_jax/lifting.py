@@ -1,0 +1,231 @@
+"""Multi-view back-projection and per-point view statistics, streamed over the views.
+
+Both functions run a `lax.scan` over the source views that carries running sums, so neither the forward pass nor
+the backward pass holds a per-view volume (`[V, X, Y, Z, C]` or `[rays, samples, V, C]`); with `remat=True` the scan
+body is wrapped in `jax.checkpoint`, so the backward pass recomputes each view's projection and gathers instead of
+storing them, and its memory does not grow with V either. Sums are accumulated in float32 whatever the input dtype.
+
+Conventions are those of `geometry.py`: world metres, `world2cam` [V, 4, 4] (OpenCV axes), intrinsics [V, 3, 3] at
+the resolution of the map they project into, pixel centres at integer (u, v) = (column, row).
+"""
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from nerfdet_jax import geometry
+
+Array = jnp.ndarray
+
+
+def _check_views(name: str, maps: Array, world2cam: Array, intrinsics: Array) -> None:
+  """Static shape checks shared by the public functions (they run once, at trace time)."""
+  if maps.ndim != 4:
+    raise ValueError(f'{name} must be [V, H, W, C], got shape {maps.shape}.')
+  n_views = maps.shape[0]
+  if world2cam.shape != (n_views, 4, 4):
+    raise ValueError(f'world2cam must be [V, 4, 4] with V = {n_views} (the views of {name}), '
+                     f'got shape {world2cam.shape}.')
+  if intrinsics.shape != (n_views, 3, 3):
+    raise ValueError(f'intrinsics must be [V, 3, 3] with V = {n_views} (the views of {name}), '
+                     f'got shape {intrinsics.shape}.')
+
+
+def _scan_views(body: Callable, init, xs, remat: bool):
+  """lax.scan over the leading (view) axis of `xs`, the body checkpointed when `remat`."""
+  if remat:
+    # prevent_cse=False is safe inside scan (the loop already keeps the recomputation apart).
+    body = jax.checkpoint(body, prevent_cse=False)
+  carry, _ = jax.lax.scan(body, init, xs)
+  return carry
+
+
+def lift_views(features: Array, world2cam: Array, intrinsics: Array, points: Array, *,
+               remat: bool = True) -> tuple[Array, Array]:
+  """Mean of the nearest-pixel features over the views that see each point (the original's `backproject`).
+
+  Each point is projected into every view; the feature at the nearest pixel (rounding half to even, like
+  torch.round) counts if 0 <= u < w, 0 <= v < h and the point is in front of the camera (depth > 0). The result is
+  the mean over the views that count, 0 where none does. Gradients flow to `features` (the rounding makes the
+  result piecewise constant in the cameras and points).
+
+  Args:
+    features: [V, h, w, C] feature maps (any float dtype; the sums are float32).
+    world2cam: [V, 4, 4] world -> camera.
+    intrinsics: [V, 3, 3] at the feature-map resolution (image K scaled by 1 / stride with
+      `geometry.scale_intrinsics`).
+    points: [..., 3] world metres, e.g. the [X, Y, Z, 3] voxel points.
+    remat: checkpoint the per-view scan body (backward memory independent of V).
+
+  Returns:
+    mean: [..., C] in `features.dtype`, 0 where count == 0.
+    count: [...] float32, the number of views that see the point.
+  """
+  _check_views('features', features, world2cam, intrinsics)
+  n_views, height, width, channels = features.shape
+  lead_shape = points.shape[:-1]
+  flat_points = jnp.reshape(points, (-1, 3)).astype(jnp.float32)
+  flat_features = jnp.reshape(features, (n_views, height * width, channels))
+
+  def body(carry, view):
+    feature_sum, count = carry
+    view_features, view_world2cam, view_intrinsics = view
+    uv, depth = geometry.project_points(flat_points, view_world2cam, view_intrinsics)
+    pixel = jnp.round(uv)
+    u, v = pixel[:, 0], pixel[:, 1]
+    seen = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (depth > 0)
+    # Clip before the integer cast: points near the camera plane project to huge coordinates.
+    column = jnp.clip(u, 0, width - 1).astype(jnp.int32)
+    row = jnp.clip(v, 0, height - 1).astype(jnp.int32)
+    gathered = jnp.take(view_features, row * width + column, axis=0, mode='clip').astype(jnp.float32)
+    feature_sum = feature_sum + jnp.where(seen[:, None], gathered, 0.0)
+    return (feature_sum, count + seen.astype(jnp.float32)), None
+
+  n_points = flat_points.shape[0]
+  init = (jnp.zeros((n_points, channels), jnp.float32), jnp.zeros((n_points,), jnp.float32))
+  feature_sum, count = _scan_views(body, init, (flat_features, world2cam, intrinsics), remat)
+  mean = jnp.where(count[:, None] > 0, feature_sum / jnp.maximum(count, 1.0)[:, None], 0.0)
+  return (jnp.reshape(mean.astype(features.dtype), lead_shape + (channels,)),
+          jnp.reshape(count, lead_shape))
+
+
+def bilinear_sample(image: Array, uv: Array) -> Array:
+  """Bilinear sample of one map at continuous pixel coordinates, pixel centres at integers.
+
+  This is grid_sample(align_corners=True) in our pixel units. Coordinates are clamped into [0, w - 1] x [0, h - 1]
+  (border padding): the original pads with zeros, which only matters outside the map, where our callers mask the
+  samples, except for the last 1 - 1/stride pixel of a stride-s feature map, which we extend rather than fade.
+
+  Args:
+    image: [h, w, C] any float dtype.
+    uv: [N, 2] (u = column, v = row) pixel coordinates.
+
+  Returns:
+    [N, C] float32.
+  """
+  height, width, channels = image.shape
+  flat = jnp.reshape(image, (height * width, channels))
+  u = jnp.clip(uv[:, 0], 0.0, width - 1.0)
+  v = jnp.clip(uv[:, 1], 0.0, height - 1.0)
+  # The lower corner stays <= size - 2 so that u == w - 1 exactly takes the upper corner with weight 1.
+  u0 = jnp.clip(jnp.floor(u), 0, max(width - 2, 0))
+  v0 = jnp.clip(jnp.floor(v), 0, max(height - 2, 0))
+  du = (u - u0)[:, None]
+  dv = (v - v0)[:, None]
+  c0 = u0.astype(jnp.int32)
+  r0 = v0.astype(jnp.int32)
+  c1 = jnp.minimum(c0 + 1, width - 1)
+  r1 = jnp.minimum(r0 + 1, height - 1)
+
+  def tap(row, column):
+    return jnp.take(flat, row * width + column, axis=0, mode='clip').astype(jnp.float32)
+
+  top = tap(r0, c0) * (1.0 - du) + tap(r0, c1) * du
+  bottom = tap(r1, c0) * (1.0 - du) + tap(r1, c1) * du
+  return top * (1.0 - dv) + bottom * dv
+
+
+def view_statistics(points: Array, images: Array, features: Array, world2cam: Array, intrinsics: Array,
+                    feature_stride: float, *, remat: bool = True) -> tuple[Array, Array]:
+  """Masked mean and exp(-variance) over views of bilinearly sampled RGB and features (the G-MLP input).
+
+  One function serves the voxel points (opacity) and the NeRF ray samples, so both use one projection convention.
+  Each point is projected once per view at image resolution; the image is sampled at (u, v) and the stride-s
+  feature map at (u, v) / s (that is, with intrinsics / s), both bilinearly (`bilinear_sample`). A point is
+  observed in a view if 0 <= u <= W - 1, 0 <= v <= H - 1 (image resolution) and depth > 0.
+
+  Differences from the original: its ray path sums the variance over ALL views, including those that miss the
+  point, and its voxel path adds the `mapping` bias of the views that miss into the mean and samples voxels at
+  the nearest pixel; here mean and variance are taken over the observed views only, for voxels and rays alike,
+  with bilinear sampling for both. Where no view observes a point, mean and exp(-var) are 0 (the original sets
+  var = 1e6 there).
+
+  The variance comes from running sums of (x - c) and (x - c)^2 with c the per-channel mean of the maps over all
+  views and pixels (a constant, gradient stopped): the sums are linear in each view's samples, so the backward
+  pass needs no per-view state, and the shift keeps float32 cancellation at the scale of the spread of the
+  values, not of their offset.
+
+  Args:
+    points: [N, 3] world metres.
+    images: [V, H, W, 3] float RGB in [0, 1].
+    features: [V, h, w, Cf] float feature maps at stride `feature_stride` (the 32-ch `mapping` of P2).
+    world2cam: [V, 4, 4] world -> camera.
+    intrinsics: [V, 3, 3] at image resolution.
+    feature_stride: image pixels per feature pixel (4 for P2).
+    remat: checkpoint the per-view scan body (backward memory independent of V).
+
+  Returns:
+    stats: [N, 2 * (3 + Cf)] float32 = [rgb_mean(3), feat_mean(Cf), exp(-rgb_var)(3), exp(-feat_var)(Cf)],
+      population variance (divided by the number of observing views).
+    n_views: [N] float32, the number of views that observe each point.
+  """
+  _check_views('images', images, world2cam, intrinsics)
+  if features.ndim != 4 or features.shape[0] != images.shape[0]:
+    raise ValueError(f'features must be [V, h, w, Cf] with V = {images.shape[0]} (the views of images), '
+                     f'got shape {features.shape}.')
+  if images.shape[-1] != 3:
+    raise ValueError(f'images must be RGB [V, H, W, 3], got shape {images.shape}.')
+  if not jnp.issubdtype(images.dtype, jnp.floating):
+    raise TypeError(f'images must be float RGB in [0, 1], got dtype {images.dtype}: divide uint8 images by 255.')
+  height, width = images.shape[1:3]
+  n_channels = 3 + features.shape[-1]
+  points = points.astype(jnp.float32)
+  shift = jax.lax.stop_gradient(jnp.concatenate([
+      jnp.mean(images, axis=(0, 1, 2), dtype=jnp.float32),
+      jnp.mean(features, axis=(0, 1, 2), dtype=jnp.float32)]))
+  inv_stride = 1.0 / feature_stride
+
+  def body(carry, view):
+    value_sum, square_sum, count = carry
+    view_image, view_features, view_world2cam, view_intrinsics = view
+    uv, depth = geometry.project_points(points, view_world2cam, view_intrinsics)
+    u, v = uv[:, 0], uv[:, 1]
+    observed = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (depth > 0)
+    values = jnp.concatenate([bilinear_sample(view_image, uv),
+                              bilinear_sample(view_features, uv * inv_stride)], axis=-1)
+    centred = jnp.where(observed[:, None], values - shift, 0.0)
+    return (value_sum + centred, square_sum + centred * centred,
+            count + observed.astype(jnp.float32)), None
+
+  n_points = points.shape[0]
+  init = (jnp.zeros((n_points, n_channels), jnp.float32), jnp.zeros((n_points, n_channels), jnp.float32),
+          jnp.zeros((n_points,), jnp.float32))
+  value_sum, square_sum, count = _scan_views(body, init, (images, features, world2cam, intrinsics), remat)
+  seen = count[:, None] > 0
+  inv_count = 1.0 / jnp.maximum(count, 1.0)[:, None]
+  centred_mean = value_sum * inv_count
+  variance = jnp.maximum(square_sum * inv_count - centred_mean * centred_mean, 0.0)
+  mean = jnp.where(seen, centred_mean + shift, 0.0)
+  exp_neg_var = jnp.where(seen, jnp.exp(-variance), 0.0)
+  stats = jnp.concatenate([mean, exp_neg_var], axis=-1)
+  return stats, count
+
+
+def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, images: Array, features: Array,
+                  world2cam: Array, intrinsics: Array, feature_stride: float, *,
+                  remat: bool = True) -> tuple[Array, Array]:
+  """Opacity of each voxel point from the shared G-MLP density: alpha = 1 - exp(-sigma).
+
+  No sigmoid and no temperature, as the original; gradients are not stopped, so the detection loss trains the
+  G-MLP, the `mapping` and the backbone through alpha. The caller multiplies alpha into the `lift_views` mean and
+  zeroes the voxels no view sees (there the statistics are 0 and alpha is meaningless).
+
+  Args:
+    density_fn: pure function (points [N, 3], stats [N, 2 * (3 + Cf)]) -> sigma [N] >= 0, e.g.
+      `lambda p, s: GeometryMLP(...).apply({'params': gmlp_params}, p, s, None)[0]`.
+    points: [X, Y, Z, 3] world metres (any leading shape works).
+    images, features, world2cam, intrinsics, feature_stride, remat: as `view_statistics`.
+
+  Returns:
+    alpha: [X, Y, Z] float32 in [0, 1).
+    n_views: [X, Y, Z] float32, views that observe each point (view_statistics' rule, not lift_views' count).
+  """
+  lead_shape = points.shape[:-1]
+  flat_points = jnp.reshape(points, (-1, 3))
+  stats, n_views = view_statistics(flat_points, images, features, world2cam, intrinsics, feature_stride,
+                                   remat=remat)
+  sigma = jnp.reshape(density_fn(flat_points, stats), (-1,)).astype(jnp.float32)
+  # -expm1(-sigma) == 1 - exp(-sigma), exact for small sigma.
+  alpha = -jnp.expm1(-sigma)
+  return jnp.reshape(alpha, lead_shape), jnp.reshape(n_views, lead_shape)

@@ -1,0 +1,269 @@
+"""The NeRF branch: positional encoding, ray drawing, stratified samples, volume rendering, per-ray rendering.
+
+Rays follow `geometry.py`: directions are not normalised, their camera-z component is 1, so the sample parameter t
+is camera depth in metres. Pixel centres are at integer (u, v); the original adds +0.5 to the pixel index when it
+builds target rays (a half-pixel shift between its rays and its projections) which we drop.
+
+Everything is computed in float32. The per-ray function `render_ray` is written for one ray and `jax.vmap`-ed over
+rays (`render_rays`) or `lax.map`-ed in chunks (`render_image`); the view statistics it needs stream over the source
+views (`lifting.view_statistics`), so nothing of shape [rays, samples, views, channels] is ever built.
+"""
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from nerfdet_jax import geometry
+from nerfdet_jax import lifting
+
+Array = jnp.ndarray
+# field_fn(points [S, 3], stats [S, F], direction [3]) -> (sigma [S], rgb [S, 3]).
+FieldFn = Callable[[Array, Array, Array], tuple[Array, Array]]
+
+# The original's 1e-10 inside the transmittance product, kept so that T never reaches exactly 0 after one sample.
+_TRANSMITTANCE_EPS = 1e-10
+
+
+def positional_encoding(x: Array, num_freqs: int) -> Array:
+  """NeRF encoding without a pi factor: [x, sin(2^k x) for k < F, cos(2^k x) for k < F].
+
+  Frequency-major, the D coordinates inside each frequency (the original's SinusoidalEncoder; it writes cos as
+  sin(. + pi / 2)).
+
+  Args:
+    x: [..., D] (world metres for points, the unnormalised direction for view encodings).
+    num_freqs: F >= 0.
+
+  Returns:
+    [..., D * (1 + 2 F)].
+  """
+  if num_freqs == 0:
+    return x
+  scales = 2.0 ** jnp.arange(num_freqs, dtype=x.dtype)
+  scaled = jnp.reshape(x[..., None, :] * scales[:, None], x.shape[:-1] + (num_freqs * x.shape[-1],))
+  return jnp.concatenate([x, jnp.sin(scaled), jnp.cos(scaled)], axis=-1)
+
+
+def volume_render(sigma: Array, rgb: Array, t: Array) -> dict[str, Array]:
+  """Alpha compositing along ONE ray, as the original (IBRNet-style: no sample spacing, no background).
+
+  alpha_i = 1 - exp(-sigma_i); T_i = prod_{j<i} (1 - alpha_j + 1e-10), T_0 = 1; w_i = alpha_i T_i. The product is
+  an exclusive cumulative sum of log(exp(-sigma_j) + 1e-10) (the same number), whose gradient stays finite for
+  sigma = 0 and for huge sigma, where cumprod's would not.
+
+  Args:
+    sigma: [S] densities >= 0 (per sample, not per metre).
+    rgb: [S, 3] colours.
+    t: [S] sample depths along the ray, metres (camera z).
+
+  Returns:
+    dict(rgb [3] = sum w c, depth [] = sum w t / (sum w + 1e-8) clamped to [min t, max t] of this ray (the
+    original clamps to the range of the whole ray batch), weights [S], opacity [] = sum w).
+  """
+  sigma = sigma.astype(jnp.float32)
+  alpha = -jnp.expm1(-sigma)
+  log_pass = jnp.logaddexp(-sigma, jnp.log(_TRANSMITTANCE_EPS))
+  log_transmittance = jnp.concatenate([jnp.zeros((1,), jnp.float32), jnp.cumsum(log_pass)[:-1]])
+  weights = alpha * jnp.exp(log_transmittance)
+  opacity = jnp.sum(weights)
+  depth = jnp.sum(weights * t) / (opacity + 1e-8)
+  depth = jnp.clip(depth, jnp.min(t), jnp.max(t))
+  return dict(rgb=jnp.sum(weights[:, None] * rgb.astype(jnp.float32), axis=0), depth=depth, weights=weights,
+              opacity=opacity)
+
+
+def stratified_samples(rng: Array | None, n_samples: int, near: float, far: float, *,
+                       batch_shape: Sequence[int] = ()) -> Array:
+  """Sample depths on [near, far]: the inclusive linspace, or with `rng` jittered within each sample's bin.
+
+  With an rng each sample is uniform between the midpoints of its neighbours (the first bin starts at `near`, the
+  last ends at `far`), independently per sample and per ray; `rng=None` is the deterministic grid (evaluation).
+
+  Args:
+    rng: a jax.random key, or None.
+    n_samples: S.
+    near, far: metres (camera depth).
+    batch_shape: leading shape for independent draws, e.g. (R,) for one row per ray.
+
+  Returns:
+    t: [*batch_shape, S] float32, increasing along the last axis.
+  """
+  grid = jnp.linspace(near, far, n_samples, dtype=jnp.float32)
+  shape = tuple(batch_shape) + (n_samples,)
+  if rng is None:
+    return jnp.broadcast_to(grid, shape)
+  mids = 0.5 * (grid[1:] + grid[:-1])
+  lower = jnp.concatenate([grid[:1], mids])
+  upper = jnp.concatenate([mids, jnp.full((1,), far, jnp.float32)])
+  return lower + (upper - lower) * jax.random.uniform(rng, shape, jnp.float32)
+
+
+def draw_rays(rng: Array, target_images: Array, target_intrinsics: Array, target_world2cam: Array, n_rays: int,
+              margin: int, target_depth: Array | None = None) -> dict[str, Array]:
+  """Draws training rays from the pixels of all target views pooled, without replacement, on device.
+
+  Candidate pixels have u in [margin, W - margin) and v in [margin, H - margin); with `target_depth` only those
+  with depth > 0. The draw takes the `n_rays` candidates with the largest iid uniform keys (a uniformly random
+  subset). If fewer than `n_rays` candidates are valid, the valid ones are repeated in their random order to fill
+  the batch (so each is used about equally often); `valid` is False only when no pixel at all has depth > 0.
+  The ray goes through the pixel centre (integer coordinates; the original's +0.5 is dropped).
+
+  Args:
+    rng: a jax.random key.
+    target_images: [Vt, H, W, 3] uint8 RGB.
+    target_intrinsics: [Vt, 3, 3] at image resolution.
+    target_world2cam: [Vt, 4, 4] world -> camera.
+    n_rays: R.
+    margin: pixels excluded at each border.
+    target_depth: [Vt, H, W] metres, 0 where missing, or None.
+
+  Returns:
+    dict(origins [R, 3] world metres, directions [R, 3] world frame with camera-z 1, rgb [R, 3] float32 in
+    [0, 1], depth [R] metres (0 without target_depth), pixels [R, 2] float32 (u, v), view [R] int32,
+    valid [R] bool).
+  """
+  target_images = jnp.asarray(target_images)
+  if target_images.dtype != jnp.uint8:
+    raise TypeError(f'target_images must be uint8 RGB (the batch contract), got dtype {target_images.dtype}.')
+  n_views, height, width = target_images.shape[:3]
+  crop_h, crop_w = height - 2 * margin, width - 2 * margin
+  if crop_h <= 0 or crop_w <= 0:
+    raise ValueError(f'margin={margin} leaves no pixels in {height}x{width} target images: lower nerf.margin.')
+  n_candidates = n_views * crop_h * crop_w
+  if n_rays > n_candidates:
+    raise ValueError(f'n_rays={n_rays} exceeds the {n_candidates} candidate pixels of {n_views} target views '
+                     f'({crop_h}x{crop_w} each after the margin): lower nerf.n_rays.')
+  keys = jax.random.uniform(rng, (n_candidates,), jnp.float32)
+  if target_depth is not None:
+    target_depth = jnp.asarray(target_depth)
+    if target_depth.shape != (n_views, height, width):
+      raise ValueError(f'target_depth must be [Vt, H, W] = {(n_views, height, width)}, got {target_depth.shape}.')
+    crop_valid = (target_depth[:, margin:height - margin, margin:width - margin] > 0).reshape(-1)
+    keys = jnp.where(crop_valid, keys, -1.0)
+    n_valid = jnp.sum(crop_valid)
+  else:
+    n_valid = jnp.asarray(n_candidates)
+  _, order = jax.lax.top_k(keys, n_rays)
+  # The valid candidates come first in `order`; cycle through them when there are fewer than n_rays.
+  flat = order[jnp.arange(n_rays) % jnp.maximum(jnp.minimum(n_valid, n_rays), 1)]
+  view = (flat // (crop_h * crop_w)).astype(jnp.int32)
+  within = flat % (crop_h * crop_w)
+  row = margin + within // crop_w
+  column = margin + within % crop_w
+  pixels = jnp.stack([column, row], axis=-1).astype(jnp.float32)
+  rgb = target_images[view, row, column].astype(jnp.float32) / 255.0
+  if target_depth is not None:
+    depth = target_depth[view, row, column].astype(jnp.float32)
+    valid = depth > 0
+  else:
+    depth = jnp.zeros((n_rays,), jnp.float32)
+    valid = jnp.ones((n_rays,), bool)
+  cam2world = geometry.invert_rigid(jnp.asarray(target_world2cam, jnp.float32))[view]
+  origins, directions = jax.vmap(geometry.pixel_rays)(pixels, jnp.asarray(target_intrinsics, jnp.float32)[view],
+                                                      cam2world)
+  return dict(origins=origins, directions=directions, rgb=rgb, depth=depth, pixels=pixels, view=view,
+              valid=valid)
+
+
+def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, images: Array, features: Array,
+               world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
+               min_observed_samples: int = 9, *, remat: bool = True) -> dict[str, Array]:
+  """Renders ONE ray from the source views: view statistics at its samples -> field -> volume rendering.
+
+  points = origin + t * direction; a sample is observed if at least `min_views` source views see it; the ray is
+  valid (enters the loss) if at least `min_observed_samples` samples are observed (the original's "> 8 of 64").
+  As the original, sigma and rgb of unobserved samples are not zeroed: the masks act only in the loss.
+
+  Args:
+    field_fn: pure function (points [S, 3], stats [S, F], direction [3]) -> (sigma [S], rgb [S, 3]); see
+      `render_rays` for how to build one from GeometryMLP parameters.
+    origin: [3] world metres.
+    direction: [3] world frame, camera-z 1 in its target camera (t is camera depth).
+    t: [S] sample depths, metres.
+    images, features, world2cam, intrinsics, feature_stride, remat: the source views, as
+      `lifting.view_statistics` (images float RGB in [0, 1]).
+    min_views, min_observed_samples: the observed / valid rules.
+
+  Returns:
+    dict(rgb [3], depth [], opacity [], weights [S], observed [S] bool, valid [] bool).
+  """
+  points = origin[None, :] + t[:, None] * direction[None, :]
+  stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, feature_stride,
+                                           remat=remat)
+  sigma, rgb = field_fn(points, stats, direction)
+  out = volume_render(sigma, rgb, t)
+  observed = n_views >= min_views
+  out['observed'] = observed
+  out['valid'] = jnp.sum(observed) >= min_observed_samples
+  return out
+
+
+def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, images: Array, features: Array,
+                world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
+                min_observed_samples: int = 9, *, remat: bool = True) -> dict[str, Array]:
+  """`render_ray` vmapped over rays (the source views are shared, not copied per ray).
+
+  `field_fn` must be a pure function of arrays so that vmap applies; close it over the parameters:
+
+    field_fn = lambda p, s, d: GeometryMLP().apply(
+        {'params': gmlp_params}, p, s, jnp.broadcast_to(d, p.shape))
+    out = render_rays(field_fn, rays['origins'], rays['directions'], t, images, features, world2cam, intrinsics, 4)
+
+  Args:
+    origins, directions: [R, 3].
+    t: [R, S] (one row per ray, e.g. stratified) or [S] (shared).
+    the rest: as `render_ray`.
+
+  Returns:
+    dict(rgb [R, 3], depth [R], opacity [R], weights [R, S], observed [R, S] bool, valid [R] bool).
+  """
+  def one_ray(origin, direction, ray_t):
+    return render_ray(field_fn, origin, direction, ray_t, images, features, world2cam, intrinsics,
+                      feature_stride, min_views, min_observed_samples, remat=remat)
+
+  return jax.vmap(one_ray, in_axes=(0, 0, 0 if t.ndim == 2 else None))(origins, directions, t)
+
+
+def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_hw: Sequence[int], near: float,
+                 far: float, n_samples: int, images: Array, features: Array, source_world2cam: Array,
+                 source_intrinsics: Array, feature_stride: float, chunk: int, margin: int = 0,
+                 min_views: int = 2, min_observed_samples: int = 9) -> dict[str, Array]:
+  """Renders every pixel of one (target) view with deterministic samples, `chunk` rays at a time.
+
+  Rays go through the pixel centres of the margin-cropped image (u in [margin, W - margin), v likewise); chunks
+  run under `lax.map(..., batch_size=chunk)`, so memory is bounded by the chunk, not by the image.
+
+  Args:
+    field_fn: as `render_ray`.
+    intrinsics: [3, 3] of the rendered view, at `image_hw`.
+    world2cam: [4, 4] of the rendered view.
+    image_hw: (H, W) of the rendered view.
+    near, far, n_samples: the deterministic samples (metres of camera depth).
+    images, features, source_world2cam, source_intrinsics, feature_stride: the source views, as
+      `lifting.view_statistics`.
+    chunk: rays per chunk.
+    margin: pixels cropped at each border.
+    min_views, min_observed_samples: as `render_ray`.
+
+  Returns:
+    dict(rgb [H', W', 3], depth [H', W'], opacity [H', W'], valid [H', W'] bool), H' = H - 2 margin, W' likewise.
+  """
+  height, width = image_hw
+  crop_h, crop_w = height - 2 * margin, width - 2 * margin
+  if crop_h <= 0 or crop_w <= 0:
+    raise ValueError(f'margin={margin} leaves no pixels in a {height}x{width} image.')
+  rows, columns = jnp.meshgrid(jnp.arange(margin, height - margin, dtype=jnp.float32),
+                               jnp.arange(margin, width - margin, dtype=jnp.float32), indexing='ij')
+  pixels = jnp.stack([columns, rows], axis=-1).reshape(-1, 2)
+  cam2world = geometry.invert_rigid(jnp.asarray(world2cam, jnp.float32))
+  origins, directions = geometry.pixel_rays(pixels, jnp.asarray(intrinsics, jnp.float32), cam2world)
+  t = stratified_samples(None, n_samples, near, far)
+
+  def one_ray(ray):
+    out = render_ray(field_fn, ray[0], ray[1], t, images, features, source_world2cam, source_intrinsics,
+                     feature_stride, min_views, min_observed_samples)
+    return {key: out[key] for key in ('rgb', 'depth', 'opacity', 'valid')}
+
+  out = jax.lax.map(one_ray, (origins, directions), batch_size=chunk)
+  return {key: jnp.reshape(value, (crop_h, crop_w) + value.shape[1:]) for key, value in out.items()}

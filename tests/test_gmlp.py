@@ -1,0 +1,82 @@
+"""GeometryMLP: layer widths of the original, xavier init, output ranges, and the forward pass by hand."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nerfdet_jax.models.gmlp import GeometryMLP
+from nerfdet_jax.rendering import positional_encoding
+
+
+def _init(mlp, n=5, n_stats=70, seed=0):
+  rng = np.random.default_rng(seed)
+  points = rng.normal(size=(n, 3)).astype(np.float32)
+  stats = rng.uniform(size=(n, n_stats)).astype(np.float32)
+  directions = rng.normal(size=(n, 3)).astype(np.float32)
+  params = mlp.init(jax.random.key(seed), points, stats, directions)['params']
+  return params, points, stats, directions
+
+
+def test_real_size_kernel_shapes():
+  params, *_ = _init(GeometryMLP())
+  shapes = {name: layer['kernel'].shape for name, layer in params.items()}
+  assert shapes == {
+      'trunk_0': (133, 256), 'trunk_1': (256, 256), 'trunk_2': (256, 256), 'trunk_3': (256, 256),
+      'sigma_head': (389, 1),         # skip concat 256 + 133 after the last trunk layer
+      'bottleneck': (389, 256),
+      'color_hidden': (283, 128),     # 256 + 27 (direction encoding, 4 frequencies)
+      'color_out': (128, 3)}
+
+
+def test_xavier_uniform_init_and_zero_bias():
+  params, *_ = _init(GeometryMLP())
+  for name, layer in params.items():
+    fan_in, fan_out = layer['kernel'].shape
+    bound = np.sqrt(6.0 / (fan_in + fan_out))
+    kernel = np.asarray(layer['kernel'])
+    np.testing.assert_array_equal(layer['bias'], 0.0)
+    assert np.abs(kernel).max() <= bound
+    if kernel.size >= 30000:
+      # Uniform(-b, b): std b / sqrt(3), and the extremes come close to the bound.
+      np.testing.assert_allclose(kernel.std(), bound / np.sqrt(3), rtol=0.03)
+      assert np.abs(kernel).max() > 0.99 * bound
+
+
+def test_forward_matches_a_numpy_transcription():
+  mlp = GeometryMLP(width=16, depth=3, pe_freqs=3, dir_freqs=2, color_width=8)
+  params, points, stats, directions = _init(mlp, n_stats=6, seed=1)
+  # Random biases so that a wrong bias path would show (the init ones are 0).
+  params = jax.tree_util.tree_map(
+      lambda x: x + 0.1 * np.random.default_rng(x.size).normal(size=x.shape).astype(np.float32), params)
+  sigma, rgb = mlp.apply({'params': params}, points, stats, directions)
+  p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params)
+  dense = lambda name, x: x @ p[name]['kernel'] + p[name]['bias']
+  relu = lambda x: np.maximum(x, 0)
+  encoded = np.concatenate([np.asarray(positional_encoding(points, 3)), stats], -1)
+  hidden = encoded
+  for index in range(3):
+    hidden = relu(dense(f'trunk_{index}', hidden))
+  trunk = np.concatenate([hidden, encoded], -1)
+  want_sigma = relu(dense('sigma_head', trunk))[:, 0]
+  color = relu(dense('color_hidden', np.concatenate(
+      [dense('bottleneck', trunk), np.asarray(positional_encoding(directions, 2))], -1)))
+  want_rgb = 1 / (1 + np.exp(-dense('color_out', color)))
+  np.testing.assert_allclose(sigma, want_sigma, rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(rgb, want_rgb, rtol=1e-4, atol=1e-5)
+  # Density only: same sigma, no colour.
+  sigma_only, none = mlp.apply({'params': params}, points, stats, None)
+  assert none is None
+  np.testing.assert_allclose(sigma_only, sigma, rtol=1e-6)
+
+
+def test_density_nonnegative_colour_in_open_unit_interval():
+  mlp = GeometryMLP()
+  params, *_ = _init(mlp)
+  rng = np.random.default_rng(2)
+  points = rng.normal(0, 3, (512, 3)).astype(np.float32)
+  stats = rng.normal(0, 5, (512, 70)).astype(np.float32)
+  directions = rng.normal(size=(512, 3)).astype(np.float32)
+  sigma, rgb = jax.jit(lambda *a: mlp.apply({'params': params}, *a))(points, stats, directions)
+  assert sigma.shape == (512,) and rgb.shape == (512, 3)
+  assert np.all(sigma >= 0) and np.any(sigma > 0) and np.any(sigma == 0)
+  assert np.all(rgb > 0) and np.all(rgb < 1)

@@ -1,0 +1,366 @@
+"""Lifting and view statistics against hand-made cases and a naive float64 numpy loop over views."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from nerfdet_jax import geometry
+from nerfdet_jax import lifting
+from nerfdet_jax.models.gmlp import GeometryMLP
+
+
+def _look_at(eye, target):
+  """world2cam [4, 4] of an OpenCV camera at `eye` looking at `target`, world z up."""
+  forward = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
+  forward /= np.linalg.norm(forward)
+  right = np.cross(forward, [0.0, 0.0, 1.0])
+  right /= np.linalg.norm(right)
+  down = np.cross(forward, right)
+  cam2world = np.eye(4)
+  cam2world[:3, :3] = np.stack([right, down, forward], axis=1)
+  cam2world[:3, 3] = eye
+  return np.linalg.inv(cam2world)
+
+
+def _scene(n_views, height, width, channels, n_points, seed=0, stride=1):
+  """Cameras on a circle looking at the origin, random maps, points near the origin plus some no view sees."""
+  rng = np.random.default_rng(seed)
+  world2cam = []
+  for index in range(n_views):
+    angle = 2 * np.pi * index / n_views + rng.uniform(-0.2, 0.2)
+    eye = [2.5 * np.cos(angle), 2.5 * np.sin(angle), rng.uniform(0.3, 1.2)]
+    world2cam.append(_look_at(eye, rng.normal(0.0, 0.2, 3)))
+  world2cam = np.stack(world2cam).astype(np.float32)
+  focal = 0.9 * width
+  intrinsics = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]], np.float32)
+  intrinsics = np.broadcast_to(intrinsics, (n_views, 3, 3)).copy()
+  maps = rng.normal(size=(n_views, height // stride, width // stride, channels)).astype(np.float32)
+  points = rng.uniform(-1.2, 1.2, (n_points, 3)).astype(np.float32)
+  points[:3] = [[0.0, 0.0, 40.0], [0.0, 0.0, -40.0], [0.3, -0.2, 25.0]]  # far above / below: unseen
+  return maps, world2cam, intrinsics, points
+
+
+def _project_np(points, world2cam, intrinsics):
+  cam = points.astype(np.float64) @ world2cam[:3, :3].T.astype(np.float64) + world2cam[:3, 3]
+  pix = cam @ intrinsics.T.astype(np.float64)
+  return pix[:, :2] / np.maximum(pix[:, 2:3], 1e-8), cam[:, 2]
+
+
+def _lift_naive(features, world2cam, intrinsics, points):
+  """Stacked, per-view numpy loop of the nearest-pixel mean."""
+  n_views, height, width, channels = features.shape
+  total = np.zeros((len(points), channels))
+  count = np.zeros(len(points))
+  for view in range(n_views):
+    uv, depth = _project_np(points, world2cam[view], intrinsics[view])
+    for index in range(len(points)):
+      u, v = np.round(uv[index])  # numpy rounds half to even, like torch
+      if 0 <= u < width and 0 <= v < height and depth[index] > 0:
+        total[index] += features[view, int(v), int(u)]
+        count[index] += 1
+  mean = np.where(count[:, None] > 0, total / np.maximum(count, 1)[:, None], 0.0)
+  return mean, count
+
+
+def _bilinear_np(image, u, v):
+  """Independent bilinear sample with border clamping, pixel centres at integers."""
+  height, width = image.shape[:2]
+  u = min(max(u, 0.0), width - 1.0)
+  v = min(max(v, 0.0), height - 1.0)
+  result = 0.0
+  for row in (int(np.floor(v)), int(np.floor(v)) + 1):
+    for column in (int(np.floor(u)), int(np.floor(u)) + 1):
+      weight = max(0.0, 1 - abs(u - column)) * max(0.0, 1 - abs(v - row))
+      if weight > 0:
+        result = result + weight * image[min(row, height - 1), min(column, width - 1)].astype(np.float64)
+  return result
+
+
+def _statistics_naive(points, images, features, world2cam, intrinsics, stride):
+  """Per point: gather the observed views' samples, then numpy mean / population variance over them."""
+  height, width = images.shape[1:3]
+  channels = 3 + features.shape[-1]
+  stats = np.zeros((len(points), 2 * channels))
+  n_views = np.zeros(len(points))
+  for index in range(len(points)):
+    samples = []
+    for view in range(len(images)):
+      uv, depth = _project_np(points[index:index + 1], world2cam[view], intrinsics[view])
+      u, v = uv[0]
+      if 0 <= u <= width - 1 and 0 <= v <= height - 1 and depth[0] > 0:
+        samples.append(np.concatenate([_bilinear_np(images[view], u, v),
+                                       _bilinear_np(features[view], u / stride, v / stride)]))
+    n_views[index] = len(samples)
+    if samples:
+      samples = np.stack(samples)
+      stats[index] = np.concatenate([samples.mean(0), np.exp(-samples.var(0))])
+  return stats, n_views
+
+
+# ---------------------------------------------------------------------------------------------- lift_views
+
+
+def test_lift_hand_placed_cameras_and_round_half_even():
+  # Camera 0 at the origin looking down +z; camera 1 shifted 1 m along x. f = 1, c = 0, so u = x / z exactly.
+  intrinsics = np.broadcast_to(np.eye(3, dtype=np.float32), (2, 3, 3))
+  world2cam = np.broadcast_to(np.eye(4, dtype=np.float32), (2, 4, 4)).copy()
+  world2cam[1, 0, 3] = -1.0  # camera 1 sits at x = +1
+  height, width = 4, 6
+  features = np.zeros((2, height, width, 2), np.float32)
+  features[..., 0] = np.arange(height * width).reshape(height, width)  # pixel id
+  features[1, ..., 0] += 100.0
+  features[..., 1] = 1.0
+  points = np.array([
+      [2.5, 1.5, 1.0],    # cam0 u=2.5 -> 2, v=1.5 -> 2 (half to even); cam1 u=1.5 -> 2, v -> 2
+      [3.5, 0.5, 1.0],    # cam0 u=3.5 -> 4, v=0.5 -> 0; cam1 u=2.5 -> 2, v -> 0
+      [6.5, 1.0, 1.0],    # cam0 u=6.5 -> 6 = w: outside; cam1 u=5.5 -> 6: outside
+      [0.5, -0.5, 1.0],   # cam0 u -> 0, v=-0.5 -> -0: inside (like torch); cam1 u=-0.5 -> 0: inside
+      [1.0, 1.0, -2.0],   # behind both cameras
+  ], np.float32)
+  mean, count = lifting.lift_views(features, world2cam, intrinsics, points)
+  pixel_id = lambda v, u: v * width + u
+  np.testing.assert_array_equal(count, [2, 2, 0, 2, 0])
+  expected = [(pixel_id(2, 2) + pixel_id(2, 2) + 100) / 2, (pixel_id(0, 4) + pixel_id(0, 2) + 100) / 2, 0.0,
+              (pixel_id(0, 0) + pixel_id(0, 0) + 100) / 2, 0.0]
+  np.testing.assert_allclose(mean[:, 0], expected)
+  np.testing.assert_allclose(mean[:, 1], [1, 1, 0, 1, 0])
+
+
+@pytest.mark.parametrize('remat', [True, False])
+def test_lift_streaming_equals_naive_loop(remat):
+  features, world2cam, intrinsics, points = _scene(5, 12, 16, 4, 64, seed=1)
+  points = points.reshape(4, 4, 4, 3)
+  mean, count = lifting.lift_views(features, world2cam, intrinsics, points, remat=remat)
+  want_mean, want_count = _lift_naive(features, world2cam, intrinsics, points.reshape(-1, 3))
+  assert mean.shape == (4, 4, 4, 4) and count.shape == (4, 4, 4)
+  np.testing.assert_array_equal(count.reshape(-1), want_count)
+  np.testing.assert_allclose(mean.reshape(-1, 4), want_mean, rtol=1e-5, atol=1e-6)
+  # The scene has unseen points (mean 0, count 0) and points seen by several views.
+  assert want_count[0] == 0 and np.all(np.asarray(mean).reshape(-1, 4)[:3] == 0) and want_count.max() >= 3
+
+
+def test_lift_permutation_invariant_bf16_and_gradient():
+  features, world2cam, intrinsics, points = _scene(4, 10, 12, 3, 40, seed=2)
+  mean, count = lifting.lift_views(features, world2cam, intrinsics, points)
+  order = np.array([2, 0, 3, 1])
+  mean_p, count_p = lifting.lift_views(features[order], world2cam[order], intrinsics[order], points)
+  np.testing.assert_allclose(mean_p, mean, rtol=1e-6, atol=1e-6)
+  np.testing.assert_array_equal(count_p, count)
+  # bfloat16 features: output in bfloat16, sums in float32 (so only the input rounding shows).
+  mean_bf16, _ = lifting.lift_views(features.astype(jnp.bfloat16), world2cam, intrinsics, points)
+  assert mean_bf16.dtype == jnp.bfloat16
+  np.testing.assert_allclose(np.asarray(mean_bf16, np.float32), mean, atol=3e-2)
+
+  weights = np.random.default_rng(3).normal(size=mean.shape).astype(np.float32)
+  loss = lambda f: jnp.sum(lifting.lift_views(f, world2cam, intrinsics, points)[0] * weights)
+  check_grads(loss, (features,), order=1, modes=['rev'], eps=1e-2, atol=1e-3, rtol=1e-3)
+  # Closed form: d loss / d features[view, v, u] = sum over points hitting that pixel of weights / count.
+  grad = np.asarray(jax.grad(loss)(jnp.asarray(features)))
+  want = np.zeros_like(features, dtype=np.float64)
+  for view in range(4):
+    uv, depth = _project_np(points, world2cam[view], intrinsics[view])
+    for index in range(len(points)):
+      u, v = np.round(uv[index])
+      if 0 <= u < 12 and 0 <= v < 10 and depth[index] > 0:
+        want[view, int(v), int(u)] += weights[index] / count[index]
+  np.testing.assert_allclose(grad, want, rtol=1e-5, atol=1e-6)
+  assert np.abs(want).sum() > 0
+
+
+def test_lift_rejects_mismatched_views():
+  features, world2cam, intrinsics, points = _scene(3, 8, 8, 2, 5)
+  with pytest.raises(ValueError, match='world2cam must be'):
+    lifting.lift_views(features, world2cam[:2], intrinsics, points)
+
+
+# ---------------------------------------------------------------------------------------------- view_statistics
+
+
+def test_bilinear_sampling_by_hand():
+  image = np.arange(12, dtype=np.float32).reshape(3, 4, 1) ** 2  # value at (row r, col c) = (4 r + c)^2
+  uv = np.array([[1.25, 0.5], [0.0, 0.0], [3.0, 2.0], [2.5, 1.75], [3.9, -0.3]], np.float32)
+  got = np.asarray(lifting.bilinear_sample(image, uv))[:, 0]
+  value = lambda r, c: float(4 * r + c) ** 2
+  want = [
+      0.5 * (0.75 * value(0, 1) + 0.25 * value(0, 2)) + 0.5 * (0.75 * value(1, 1) + 0.25 * value(1, 2)),
+      value(0, 0),
+      value(2, 3),  # the last pixel centre exactly
+      0.25 * (0.5 * value(1, 2) + 0.5 * value(1, 3)) + 0.75 * (0.5 * value(2, 2) + 0.5 * value(2, 3)),
+      value(0, 3),  # outside: border clamp
+  ]
+  np.testing.assert_allclose(got, want, rtol=1e-6)
+
+
+def test_view_statistics_by_hand():
+  # Two cameras, f = 1, c = 0 at image resolution 4 x 6; features 2 x 3 at stride 2.
+  intrinsics = np.broadcast_to(np.eye(3, dtype=np.float32), (2, 3, 3))
+  world2cam = np.broadcast_to(np.eye(4, dtype=np.float32), (2, 4, 4)).copy()
+  world2cam[1, 0, 3] = -1.0  # camera 1 at x = +1
+  images = np.zeros((2, 4, 6, 3), np.float32)
+  images[0] = 0.2
+  images[1] = 0.6
+  images[1, :, :, 2] = np.arange(6) / 10  # blue ramps with u in view 1
+  features = np.zeros((2, 2, 3, 1), np.float32)
+  features[0, :, :, 0] = [[0, 2, 4], [0, 2, 4]]  # = u_feature * 2
+  features[1, :, :, 0] = 10.0
+  points = np.array([[3.0, 1.0, 1.0],    # cam0 (3, 1); cam1 (2, 1)
+                     [5.5, 1.0, 1.0],    # cam0 u = 5.5 > W - 1: only cam1 at (4.5, 1)
+                     [0.0, 0.0, -1.0],   # behind both
+                     [5.0, 3.0, 1.0]],   # cam0 exactly at (W - 1, H - 1): observed; cam1 (4, 3)
+                    np.float32)
+  stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, 2)
+  np.testing.assert_array_equal(n_views, [2, 1, 0, 2])
+  # Point 0: rgb (0.2, 0.2, 0.2) and (0.6, 0.6, 0.2); feature cam0 at u_f = 1.5 -> 3, cam1 -> 10.
+  rgb_a, rgb_b = np.array([0.2, 0.2, 0.2]), np.array([0.6, 0.6, 0.2])
+  np.testing.assert_allclose(stats[0, :3], (rgb_a + rgb_b) / 2, rtol=1e-6)
+  np.testing.assert_allclose(stats[0, 3], 6.5, rtol=1e-6)
+  np.testing.assert_allclose(stats[0, 4:7], np.exp(-((rgb_a - rgb_b) / 2) ** 2), rtol=1e-6)
+  np.testing.assert_allclose(stats[0, 7], np.exp(-3.5 ** 2), rtol=1e-5)
+  # Point 1: one view, variance 0 -> exp(-0) = 1; blue at u = 4.5 is 0.45.
+  np.testing.assert_allclose(stats[1], [0.6, 0.6, 0.45, 10.0, 1, 1, 1, 1], rtol=1e-5)
+  np.testing.assert_array_equal(stats[2], 0.0)
+  # Point 3: features cam0 at (2.5, 1.5) -> border-clamped 4, cam1 10; blue 0.2 and 0.4.
+  np.testing.assert_allclose(stats[3, :4], [0.4, 0.4, 0.3, 7.0], rtol=1e-5)
+
+
+@pytest.mark.parametrize('remat', [True, False])
+def test_view_statistics_equal_naive_masked_loop(remat):
+  stride = 4
+  features, world2cam, intrinsics, points = _scene(6, 24, 32, 5, 48, seed=4, stride=stride)
+  images = np.random.default_rng(5).uniform(size=(6, 24, 32, 3)).astype(np.float32)
+  stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride, remat=remat)
+  want_stats, want_views = _statistics_naive(points, images, features, world2cam, intrinsics, stride)
+  assert stats.shape == (48, 16) and stats.dtype == jnp.float32
+  np.testing.assert_array_equal(n_views, want_views)
+  np.testing.assert_allclose(stats, want_stats, rtol=2e-5, atol=2e-5)
+  assert np.all(np.asarray(stats)[want_views == 0] == 0) and (want_views == 0).sum() >= 3
+  assert (want_views == 1).sum() + (want_views >= 2).sum() > 30
+
+
+def test_view_statistics_permutation_and_large_offset():
+  stride = 2
+  features, world2cam, intrinsics, points = _scene(5, 16, 20, 3, 30, seed=6, stride=stride)
+  # A large common offset with a small spread: raw float32 sums of x and x^2 would lose the variance.
+  features = (300.0 + 0.05 * features).astype(np.float32)
+  images = np.random.default_rng(7).uniform(size=(5, 16, 20, 3)).astype(np.float32)
+  stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride)
+  want_stats, _ = _statistics_naive(points, images, features, world2cam, intrinsics, stride)
+  np.testing.assert_allclose(stats, want_stats, rtol=1e-4, atol=1e-4)
+  order = np.array([4, 2, 0, 1, 3])
+  stats_p, n_views_p = lifting.view_statistics(points, images[order], features[order], world2cam[order],
+                                               intrinsics[order], stride)
+  np.testing.assert_allclose(stats_p, stats, rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(n_views_p, n_views)
+
+
+def _statistics_stacked(points, images, features, world2cam, intrinsics, stride):
+  """Differentiable naive version: stack every view's samples, then a two-pass masked mean / variance."""
+  height, width = images.shape[1:3]
+  values, masks = [], []
+  for view in range(images.shape[0]):
+    uv, depth = geometry.project_points(points, world2cam[view], intrinsics[view])
+    masks.append((uv[:, 0] >= 0) & (uv[:, 0] <= width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= height - 1)
+                 & (depth > 0))
+    values.append(jnp.concatenate([lifting.bilinear_sample(images[view], uv),
+                                   lifting.bilinear_sample(features[view], uv / stride)], -1))
+  values, masks = jnp.stack(values), jnp.stack(masks)[..., None].astype(jnp.float32)
+  count = jnp.maximum(masks.sum(0), 1.0)
+  mean = (values * masks).sum(0) / count
+  var = (((values - mean) ** 2) * masks).sum(0) / count
+  seen = masks.sum(0) > 0
+  return jnp.concatenate([jnp.where(seen, mean, 0), jnp.where(seen, jnp.exp(-var), 0)], -1)
+
+
+def test_view_statistics_gradients():
+  stride = 2
+  features, world2cam, intrinsics, points = _scene(4, 12, 16, 2, 20, seed=8, stride=stride)
+  images = np.random.default_rng(9).uniform(size=(4, 12, 16, 3)).astype(np.float32)
+  weights = np.random.default_rng(10).normal(size=(20, 10)).astype(np.float32)
+
+  def loss(fn, pts, img, feat):
+    stats = fn(pts, img, feat, world2cam, intrinsics, stride)
+    stats = stats[0] if isinstance(stats, tuple) else stats
+    return jnp.sum(stats * weights)
+
+  streamed = lambda p, i, f: loss(lifting.view_statistics, p, i, f)
+  stacked = lambda p, i, f: loss(_statistics_stacked, p, i, f)
+  grads = jax.jit(jax.grad(streamed, argnums=(0, 1, 2)))(points, images, features)
+  want = jax.jit(jax.grad(stacked, argnums=(0, 1, 2)))(points, images, features)
+  for got, expected in zip(grads, want):
+    assert np.all(np.isfinite(got)) and np.abs(expected).sum() > 0
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5)
+  check_grads(jax.jit(lambda f: streamed(points, images, f)), (features,), order=1, modes=['rev'], eps=1e-2,
+              atol=2e-2, rtol=2e-2)
+
+
+def test_voxel_opacity_with_hand_density():
+  stride = 2
+  features, world2cam, intrinsics, points = _scene(3, 12, 16, 2, 24, seed=11, stride=stride)
+  images = np.random.default_rng(12).uniform(size=(3, 12, 16, 3)).astype(np.float32)
+  grid = points.reshape(2, 3, 4, 3)
+  density_fn = lambda p, s: jnp.sum(s, axis=-1) + 0.1 * p[:, 0] ** 2
+  alpha, n_views = lifting.voxel_opacity(density_fn, grid, images, features, world2cam, intrinsics, stride)
+  stats, want_views = _statistics_naive(points, images, features, world2cam, intrinsics, stride)
+  sigma = stats.sum(-1) + 0.1 * points[:, 0].astype(np.float64) ** 2
+  assert alpha.shape == (2, 3, 4) and n_views.shape == (2, 3, 4)
+  np.testing.assert_allclose(alpha.reshape(-1), 1 - np.exp(-sigma), rtol=1e-5, atol=1e-6)
+  np.testing.assert_array_equal(n_views.reshape(-1), want_views)
+  # Gradients are not stopped: they reach the feature maps.
+  grad = jax.grad(lambda f: jnp.sum(lifting.voxel_opacity(density_fn, grid, images, f, world2cam, intrinsics,
+                                                          stride)[0]))(features)
+  assert np.all(np.isfinite(grad)) and np.abs(grad).sum() > 0
+
+
+def test_view_statistics_rejects_uint8_images():
+  features, world2cam, intrinsics, points = _scene(2, 8, 8, 2, 4)
+  with pytest.raises(TypeError, match='divide uint8 images by 255'):
+    lifting.view_statistics(points, np.zeros((2, 8, 8, 3), np.uint8), features, world2cam, intrinsics, 1)
+
+
+# ---------------------------------------------------------------------------------------------- memory
+
+
+def _temp_bytes(fn, *shapes):
+  """Compiled scratch memory (temp_size: buffers the program allocates besides its arguments and outputs)."""
+  return jax.jit(fn).lower(*shapes).compile().memory_analysis().temp_size_in_bytes
+
+
+def test_lift_and_opacity_memory_does_not_grow_with_views():
+  """Forward + backward compiled temp memory at V = 100 within 1.3x of V = 20, at the real grid and map sizes.
+
+  temp_size is compared, not argument size: the V feature maps themselves (and their gradient) scale with V.
+  """
+  spec = jax.ShapeDtypeStruct
+  points = spec((40, 40, 16, 3), jnp.float32)
+
+  def lift_grad(remat):
+    def loss(features, world2cam, intrinsics, pts):
+      mean, count = lifting.lift_views(features, world2cam, intrinsics, pts, remat=remat)
+      return jnp.sum(mean ** 2) + jnp.sum(count)
+    return jax.value_and_grad(loss)
+
+  def lift_temp(views, remat=True):
+    return _temp_bytes(lift_grad(remat), spec((views, 60, 80, 256), jnp.float32), spec((views, 4, 4), jnp.float32),
+                       spec((views, 3, 3), jnp.float32), points)
+
+  assert lift_temp(100) <= 1.3 * lift_temp(20)
+  # The measure does see per-view residuals: without the checkpointed body the backward stores them.
+  assert lift_temp(100, remat=False) > 2 * lift_temp(20, remat=False)
+
+  mlp = GeometryMLP(width=32, depth=2, color_width=16)
+  params = jax.eval_shape(lambda: mlp.init(jax.random.key(0), jnp.zeros((1, 3)), jnp.zeros((1, 70)),
+                                           jnp.zeros((1, 3))))['params']
+
+  def opacity_loss(gmlp_params, images, features, world2cam, intrinsics, pts):
+    density_fn = lambda p, s: mlp.apply({'params': gmlp_params}, p, s, None)[0]
+    alpha, _ = lifting.voxel_opacity(density_fn, pts, images, features, world2cam, intrinsics, 4)
+    return jnp.sum(alpha)
+
+  def opacity_temp(views):
+    return _temp_bytes(jax.value_and_grad(opacity_loss, argnums=(0, 2)), params,
+                       spec((views, 240, 320, 3), jnp.float32), spec((views, 60, 80, 32), jnp.float32),
+                       spec((views, 4, 4), jnp.float32), spec((views, 3, 3), jnp.float32), points)
+
+  assert opacity_temp(100) <= 1.3 * opacity_temp(20)
