@@ -235,10 +235,18 @@ def test_boxless_scenes_and_process_sharding(dirs, tmp_path):
   evaluated = {str(b['scene_id'][0]): b for b in _loader(config, train=False, batch_size=1)}
   assert set(evaluated) == {'train_0000', 'train_0001', 'train_0002', 'train_0003'}
   assert not evaluated['train_0002']['box_mask'].any() and evaluated['train_0001']['box_mask'].any()
-  # Two processes split the 3 scenes with boxes (one is dropped to keep the shards equal), never sharing one.
-  shards = [{str(s) for b in _take(_loader(config, batch_size=1, process_index=p, process_count=2), 6)
-             for s in b['scene_id']} for p in range(2)]
-  assert len(shards[0]) == len(shards[1]) == 1 and not shards[0] & shards[1]
+  # Two processes read alternate elements of ONE global order: interleaved, their batches are exactly those of a
+  # single process (scene, views and origin shift), so the global batch does not depend on the process layout.
+  single = _take(_loader(config, batch_size=1), 6)
+  shards = [_take(_loader(config, batch_size=1, process_index=p, process_count=2), 3) for p in range(2)]
+  interleaved = [shards[i % 2][i // 2] for i in range(6)]
+  for a, b in zip(single, interleaved):
+    assert a['scene_id'][0] == b['scene_id'][0]
+    np.testing.assert_array_equal(a['images'], b['images'])
+    np.testing.assert_array_equal(a['origin'], b['origin'])
+  # Each epoch (3 elements) visits every scene with boxes once.
+  order = [str(b['scene_id'][0]) for b in single]
+  assert set(order[:3]) == set(order[3:]) == {'train_0000', 'train_0001', 'train_0003'}
 
 
 def test_bad_frames_in_a_draw_are_redrawn(dirs, caplog):

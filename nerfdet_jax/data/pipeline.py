@@ -21,6 +21,7 @@ processes when the caller does not say: grain workers stay off the accelerator.
 import dataclasses
 import logging
 import math
+import sys
 import zlib
 from collections.abc import Sequence
 
@@ -310,6 +311,46 @@ class SceneSource:
     return f'SceneSource(path={self.path!r}, split={self.split!r}, records={len(self)}, digest={digest:08x})'
 
 
+class GlobalOrderSampler:
+  """Endless training order defined on GLOBAL element indices, the same whatever the number of processes.
+
+  grain's DataLoader asks process p of P for global indices p, p + P, p + 2P, ...; element g is scene
+  perm_e[g mod N] of epoch e = g // N (a fresh permutation of the N scenes per epoch, from (seed, e)), and its
+  augmentation rng comes from (seed, g). So with at most one worker per process, global batch t is elements
+  [t G, (t + 1) G) whatever the process layout, and 2 processes x 1 device see the same batches as 1 process x 2
+  devices. (With several workers per process, each worker batches its own interleaved elements: still a valid
+  random order, but one that depends on the layout.)
+  """
+
+  def __init__(self, num_records: int, *, seed: int, shuffle: bool, num_epochs: int | None = None):
+    if num_records < 1:
+      raise ValueError('A training split needs at least one scene.')
+    self._num_records, self._seed, self._shuffle = num_records, seed, shuffle
+    self._max_index = None if num_epochs is None else num_epochs * num_records
+    self._orders: dict[int, np.ndarray] = {}   # epoch -> permutation; read by grain's reader threads
+
+  def __len__(self) -> int:
+    return sys.maxsize if self._max_index is None else self._max_index
+
+  def __repr__(self) -> str:
+    return (f'GlobalOrderSampler(num_records={self._num_records}, seed={self._seed}, shuffle={self._shuffle}, '
+            f'max_index={self._max_index})')
+
+  def __getitem__(self, index: int) -> grain.RecordMetadata:
+    if index < 0 or (self._max_index is not None and index >= self._max_index):
+      raise IndexError(f'Sampler index {index} out of range.')
+    epoch, position = divmod(index, self._num_records)
+    order = self._orders.get(epoch)
+    if order is None:
+      if len(self._orders) > 4:
+        self._orders.clear()
+      permute = np.random.Generator(np.random.Philox(key=[self._seed, epoch])).permutation
+      order = permute(self._num_records) if self._shuffle else np.arange(self._num_records)
+      self._orders[epoch] = order
+    rng = np.random.Generator(np.random.Philox(key=[self._seed + 1, index]))
+    return grain.RecordMetadata(index=index, record_key=int(order[position]), rng=rng)
+
+
 class _TrainScene(grain.transforms.RandomMap):
 
   def __init__(self, options: SceneOptions):
@@ -461,9 +502,8 @@ def make_loader(config, split: str, *, train: bool, batch_size: int | None = Non
       raise ValueError(f'Split {split!r} of {path} has {len(positions)} scenes with boxes of config.data.nyu40_ids, '
                        f'fewer than the {process_count} processes that read it.')
     source = SceneSource(path, split, positions, [True] * len(positions), [scenes[i]['scene_id'] for i in positions])
-    sampler = grain.samplers.IndexSampler(
-        num_records=len(source), shuffle=bool(data.shuffle), num_epochs=num_epochs, seed=seed,
-        shard_options=grain.sharding.ShardOptions(process_index, process_count, drop_remainder=True))
+    sampler = GlobalOrderSampler(len(source), seed=seed, shuffle=bool(data.shuffle), num_epochs=num_epochs)
+    shard_options = grain.sharding.ShardOptions(process_index, process_count, drop_remainder=True)
     operations = [_TrainScene(options), grain.transforms.Batch(batch_size, drop_remainder=True)]
     num_batches, local_ids = None, source.scene_ids
   else:
@@ -480,8 +520,10 @@ def make_loader(config, split: str, *, train: bool, batch_size: int | None = Non
                          [scenes[i]['scene_id'] for i in positions])
     sampler = grain.samplers.IndexSampler(num_records=len(source), shuffle=False, num_epochs=1, seed=seed,
                                           shard_options=grain.sharding.NoSharding())
+    shard_options = grain.sharding.NoSharding()
     operations = [_EvalScene(options), grain.transforms.Batch(batch_size, drop_remainder=False)]
     num_batches, local_ids = per_process // batch_size, source.scene_ids
   loader = grain.DataLoader(data_source=source, sampler=sampler, operations=operations, worker_count=worker_count,
-                            worker_buffer_size=int(data.worker_buffer_size), read_options=read_options)
+                            worker_buffer_size=int(data.worker_buffer_size), read_options=read_options,
+                            shard_options=shard_options)
   return SceneLoader(loader, num_batches=num_batches, scene_ids=local_ids, worker_count=worker_count)
