@@ -17,6 +17,9 @@ def base_config() -> ml_collections.ConfigDict:
   """The full config tree with the released R50 low-res values. Other configs start from this."""
   c = ml_collections.ConfigDict()
   c.seed = 0
+  # PRNG implementation of the run's keys. 'rbg' compiles ~3x faster than 'threefry2x32' on CPU (model init
+  # is dominated by it) and is deterministic on a given backend; its streams may differ across backends.
+  c.rng_impl = 'rbg'
 
   # ------------------------------------------------------------------ data
   c.data = d = ml_collections.ConfigDict()

@@ -1,0 +1,191 @@
+"""NeRF-Det: posed RGB views -> voxel volume (weighted by the shared G-MLP's opacity) -> 3D boxes, plus the NeRF
+branch that trains the same G-MLP by rendering held-out views.
+
+One call handles the scenes of one device, stacked on a leading axis S (usually 1, as the original's one scene per
+GPU). Shapes follow the batch contract of DESIGN.md section 4.
+"""
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from nerfdet_jax import geometry
+from nerfdet_jax import lifting
+from nerfdet_jax import rendering
+from nerfdet_jax.models import fpn as fpn_lib
+from nerfdet_jax.models import gmlp as gmlp_lib
+from nerfdet_jax.models import head as head_lib
+from nerfdet_jax.models import neck3d
+from nerfdet_jax.models import resnet
+
+# ImageNet statistics in RGB order (the original normalises BGR frames with to_rgb=True: the same numbers).
+IMAGENET_MEAN = (123.675, 116.28, 103.53)
+IMAGENET_STD = (58.395, 57.12, 57.375)
+
+
+def compute_dtype(config: ml_collections.ConfigDict) -> Any:
+  name = config.model.dtype
+  if name not in ('float32', 'bfloat16'):
+    raise ValueError(f'config.model.dtype must be "float32" or "bfloat16", got {name!r}.')
+  return jnp.bfloat16 if name == 'bfloat16' else jnp.float32
+
+
+def normalize_images(images: jax.Array) -> jax.Array:
+  """uint8 RGB [..., 3] -> ImageNet-normalised float32."""
+  mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+  std = jnp.asarray(IMAGENET_STD, jnp.float32)
+  return (images.astype(jnp.float32) - mean) / std
+
+
+def stats_dim(config: ml_collections.ConfigDict) -> int:
+  """Width of the per-point view statistics: [rgb mean, feature mean, rgb exp(-var), feature exp(-var)]."""
+  return 2 * (3 + config.nerf.feature_channels)
+
+
+class NeRFDet(nn.Module):
+  """The whole detector. `config` is the full (frozen) experiment config."""
+  config: ml_collections.FrozenConfigDict  # data / model / nerf / head sections are read
+
+  def _gmlp(self, **kwargs) -> gmlp_lib.GeometryMLP:
+    n = self.config.nerf
+    return gmlp_lib.GeometryMLP(width=n.mlp_width, depth=n.mlp_depth, pe_freqs=n.pe_freqs,
+                                dir_freqs=n.dir_freqs, color_width=n.color_width, **kwargs)
+
+  def uses_gmlp(self) -> bool:
+    return bool(self.config.model.use_opacity or self.config.nerf.enabled)
+
+  @nn.compact
+  def __call__(self, batch: dict[str, jax.Array], *, train: bool, render: bool | None = None,
+               return_fields: bool = False) -> dict[str, Any]:
+    """Runs the detector (and, in training, the NeRF branch).
+
+    Args:
+      batch: the device batch (DESIGN.md section 4) with a leading scene axis S. `scene_id` must be removed.
+      train: training mode (3D-neck BatchNorm batch statistics; random rays and stratified samples).
+      render: run the NeRF branch; defaults to `train and config.nerf.enabled`. Needs the 'nerf' rng when train.
+      return_fields: also return 'fields': the G-MLP as a pure `field_fn(points [S, 3], stats [S, F],
+        direction [3]) -> (sigma [S], rgb [S, 3])` and the source views it reads (images in [0, 1], mapped
+        features, world2cam, intrinsics; leading scene axis), for rendering whole images (eval_lib, --nvs).
+        Use it inside the same jitted function: the closure holds traced parameters.
+
+    Returns:
+      dict with 'cls' / 'ctr' / 'reg': lists over the 3 levels of [S, X_l, Y_l, Z_l, K] / [...] / [..., 6]
+      (reg = positive face distances in metres), 'count' [S, X, Y, Z] views that see each voxel, 'alpha'
+      [S, X, Y, Z] opacity (ones when the opacity is off) and, when rendering, 'nerf': dict of per-ray arrays
+      [S, R, ...]: rgb, depth, valid (the ray mask), target_rgb, target_depth.
+    """
+    cfg = self.config
+    m, n = cfg.model, cfg.nerf
+    dtype = compute_dtype(cfg)
+    render = (train and n.enabled) if render is None else render
+    images = batch['images']
+    num_scenes, num_views, height, width = images.shape[:4]
+    stride = m.feature_stride
+
+    # ---- 2D: ResNet + FPN P2 on every source view.
+    backbone = resnet.ResNet(depth=m.backbone.depth, frozen_stages=m.backbone.frozen_stages, dtype=dtype,
+                             name='backbone')
+    stages = backbone(normalize_images(images.reshape((-1,) + images.shape[2:])))
+    p2 = fpn_lib.FPN(out_channels=m.fpn_channels, dtype=dtype, name='fpn')(stages)
+    feat_h, feat_w = p2.shape[1:3]
+    if (feat_h, feat_w) != (-(-height // stride), -(-width // stride)):
+      raise ValueError(f'P2 is {feat_h}x{feat_w} for {height}x{width} images; expected stride {stride}.')
+    p2 = p2.astype(jnp.float32).reshape((num_scenes, num_views, feat_h, feat_w, -1))
+
+    # ---- Lifting: per-voxel mean of P2 over the views that see the voxel, and the view count.
+    world2cam = batch['world2cam'].astype(jnp.float32)
+    intrinsics = batch['intrinsics'].astype(jnp.float32)
+    feat_intrinsics = geometry.scale_intrinsics(intrinsics, 1.0 / stride)
+    points = jax.vmap(lambda o: geometry.voxel_points(o, m.n_voxels, m.voxel_size))(batch['origin'])
+    lift = lambda f, w, k, p: lifting.lift_views(f, w, k, p, remat=m.lift_remat)
+    volume, count = jax.vmap(lift)(p2, world2cam, feat_intrinsics, points)
+
+    outputs: dict[str, Any] = {'count': count}
+    field_fn = density_fn = None
+    if self.uses_gmlp():
+      mapped = nn.Dense(n.feature_channels, name='mapping')(p2)
+      rgb01 = images.astype(jnp.float32) / 255.0
+      if self.is_initializing():
+        # Create the shared G-MLP's parameters once (colour layers only if the NeRF branch exists); the voxel
+        # and the ray paths then apply the same tree as a pure function, which jax.vmap / lax.map accept.
+        dirs = jnp.zeros((1, 3), jnp.float32) if n.enabled else None
+        self._gmlp(name='gmlp')(jnp.zeros((1, 3)), jnp.zeros((1, stats_dim(cfg))), dirs)
+      gmlp_params = self.variables['params']['gmlp']
+      gmlp = self._gmlp(parent=None)
+
+      def density_fn(pts, stats):
+        return gmlp.apply({'params': gmlp_params}, pts, stats, None)[0]
+
+      def field_fn(pts, stats, direction):
+        return gmlp.apply({'params': gmlp_params}, pts, stats, jnp.broadcast_to(direction, pts.shape))
+
+    if m.use_opacity:
+      opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride)[0]
+      alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics)
+      volume = volume * alpha[..., None]
+      outputs['alpha'] = alpha
+    else:
+      outputs['alpha'] = jnp.ones_like(count)
+    volume = jnp.where(count[..., None] > 0, volume, 0.0)
+
+    # ---- 3D neck + head.
+    levels = neck3d.FastIndoorImVoxelNeck(out_channels=m.neck_channels, n_blocks=tuple(m.neck_blocks),
+                                          conv_impl=m.conv3d_impl, dtype=dtype, name='neck')(
+                                              volume.astype(dtype), train=train)
+    head_out = head_lib.ImVoxelHead(n_classes=cfg.head.n_classes, n_levels=len(levels), conv_impl=m.conv3d_impl,
+                                    dtype=dtype, name='head')(levels)
+    outputs.update(head_out)
+
+    if return_fields:
+      if not n.enabled:
+        raise ValueError('return_fields needs the NeRF branch (config.nerf.enabled=True).')
+      outputs['fields'] = dict(field_fn=field_fn, images=rgb01, features=mapped, world2cam=world2cam,
+                               intrinsics=intrinsics)
+
+    # ---- NeRF branch: rays from the held-out target views, samples lifted from the sources, G-MLP, render.
+    if render:
+      if not n.enabled:
+        raise ValueError('The NeRF branch is off (config.nerf.enabled=False): nothing to render.')
+      rng = self.make_rng('nerf') if train else None
+      outputs['nerf'] = self._render_targets(rng, batch, field_fn, rgb01, mapped, world2cam, intrinsics, train)
+    return outputs
+
+  def _render_targets(self, rng, batch, field_fn, rgb01, mapped, world2cam, intrinsics, train):
+    n = self.config.nerf
+    stride = self.config.model.feature_stride
+    num_scenes = rgb01.shape[0]
+    use_depth = bool(n.depth_supervision)
+    keys = jax.random.split(rng, num_scenes) if rng is not None else [None] * num_scenes
+
+    def one_scene(key, t_images, t_intr, t_w2c, t_depth, images, feats, w2c, intr):
+      if key is None:
+        ray_key = sample_key = jax.random.key(0)
+      else:
+        ray_key, sample_key = jax.random.split(key)
+      rays = rendering.draw_rays(ray_key, t_images, t_intr, t_w2c, n.n_rays, n.margin,
+                                 t_depth if use_depth else None)
+      num_rays = rays['origins'].shape[0]
+      if train:
+        t = jax.vmap(lambda k: rendering.stratified_samples(k, n.n_samples, n.near, n.far))(
+            jax.random.split(sample_key, num_rays))
+      else:
+        t = jnp.broadcast_to(rendering.stratified_samples(None, n.n_samples, n.near, n.far),
+                             (num_rays, n.n_samples))
+      out = rendering.render_rays(field_fn, rays['origins'], rays['directions'], t, images, feats, w2c, intr,
+                                  stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples)
+      valid = out['valid']
+      if use_depth:
+        valid = valid & (rays['depth'] > 0)
+      return dict(rgb=out['rgb'], depth=out['depth'], valid=valid, target_rgb=rays['rgb'],
+                  target_depth=rays['depth'])
+
+    per_scene = []
+    for s in range(num_scenes):
+      per_scene.append(one_scene(
+          keys[s], batch['target_images'][s], batch['target_intrinsics'][s].astype(jnp.float32),
+          batch['target_world2cam'][s].astype(jnp.float32), batch['target_depth'][s].astype(jnp.float32),
+          rgb01[s], mapped[s], world2cam[s], intrinsics[s]))
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *per_scene)

@@ -1,0 +1,68 @@
+"""Devices, the ('data',) mesh, batch placement and multi-host start-up.
+
+Data parallelism is one mesh axis, 'data': every device holds a full replica of the state and
+`config.train.scenes_per_device` scenes of the global batch. The step is written per device and mapped with
+`jax.shard_map` (what `jax.pmap` used to do), gradients and metrics `lax.pmean`-ed over 'data'.
+"""
+
+import os
+
+from absl import logging
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+DATA_AXIS = 'data'
+
+
+def initialize_distributed(coordinator_address: str = '', num_processes: int = 1, process_id: int = 0) -> None:
+  """Starts multi-host JAX when a coordinator is named (argument or JAX_COORDINATOR_ADDRESS); else does nothing.
+
+  On CPU the cross-process collectives use gloo. Safe to call twice.
+  """
+  address = coordinator_address or os.environ.get('JAX_COORDINATOR_ADDRESS', '')
+  if not address:
+    return
+  if jax.distributed.is_initialized():
+    return
+  num_processes = int(os.environ.get('JAX_NUM_PROCESSES', num_processes))
+  process_id = int(os.environ.get('JAX_PROCESS_ID', process_id))
+  if num_processes < 1 or not 0 <= process_id < num_processes:
+    raise ValueError(f'Bad multi-host settings: process_id={process_id}, num_processes={num_processes}.')
+  jax.config.update('jax_cpu_collectives_implementation', 'gloo')
+  logging.info('jax.distributed.initialize(%s, num_processes=%d, process_id=%d)', address, num_processes,
+               process_id)
+  jax.distributed.initialize(coordinator_address=address, num_processes=num_processes, process_id=process_id)
+
+
+def make_mesh(devices=None) -> Mesh:
+  """A 1-D ('data',) mesh over all (global) devices. Built directly so its axis is Auto (DESIGN.md section 9)."""
+  devices = np.asarray(jax.devices() if devices is None else devices)
+  return Mesh(devices.reshape(-1), (DATA_AXIS,))
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+  return NamedSharding(mesh, P())
+
+
+def data_sharded(mesh: Mesh) -> NamedSharding:
+  return NamedSharding(mesh, P(DATA_AXIS))
+
+
+def device_batch(host_batch: dict, mesh: Mesh) -> dict:
+  """This process's part of the global batch (numpy, leading scene axis) -> global arrays sharded over 'data'.
+
+  Host-only entries (strings such as `scene_id`) are dropped. Each process passes its local scenes; the global
+  batch is their concatenation in process order.
+  """
+  sharding = data_sharded(mesh)
+  arrays = {k: v for k, v in host_batch.items() if isinstance(v, np.ndarray) and v.dtype.kind in 'biuf'}
+  return jax.tree.map(lambda x: jax.make_array_from_process_local_data(sharding, x), arrays)
+
+
+def global_batch_size(config) -> int:
+  return jax.device_count() * config.train.scenes_per_device
+
+
+def local_batch_size(config) -> int:
+  return jax.local_device_count() * config.train.scenes_per_device

@@ -1,0 +1,318 @@
+"""Training: the state, the optimiser of the original recipe, the sharded step and the loop.
+
+`train_and_evaluate(config, workdir)` is what `train.py` runs; tests import the pieces.
+"""
+
+import json
+import math
+import os
+import time
+from typing import Any
+
+from absl import logging
+import flax
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import tqdm
+from jax import lax
+from jax.sharding import PartitionSpec as P
+
+from nerfdet_jax import checkpoint as ckpt_lib
+from nerfdet_jax import eval_lib
+from nerfdet_jax import objective
+from nerfdet_jax import sharding
+from nerfdet_jax.data import pipeline
+from nerfdet_jax.models import nerfdet
+from nerfdet_jax.models import resnet
+
+
+@flax.struct.dataclass
+class TrainState:
+  step: jax.Array          # int32 scalar: number of optimiser steps taken
+  params: Any
+  batch_stats: Any         # 3D-neck BatchNorm running statistics (and the frozen backbone's)
+  opt_state: Any
+  rng: jax.Array           # uint32 key data of the run's base jax.random.key
+
+
+class NonFiniteLossError(RuntimeError):
+  pass
+
+
+def create_model(config: ml_collections.ConfigDict) -> nerfdet.NeRFDet:
+  return nerfdet.NeRFDet(ml_collections.FrozenConfigDict(config))
+
+
+def example_batch(config: ml_collections.ConfigDict, num_scenes: int = 1, train: bool = True) -> dict:
+  """A zero batch with the shapes of the batch contract (for initialisation and compilation)."""
+  d = config.data
+  n_images, n_targets = ((d.train_n_images, d.train_target_views) if train
+                         else (d.eval_n_images, d.eval_target_views))
+  views, h, w = n_images - n_targets, *d.image_size
+  eye = np.broadcast_to(np.eye(4, dtype=np.float32), (num_scenes, views, 4, 4))
+  intr = np.broadcast_to(np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float32), (num_scenes, views, 3, 3))
+  return {
+      'images': np.zeros((num_scenes, views, h, w, 3), np.uint8),
+      'intrinsics': np.array(intr), 'world2cam': np.array(eye),
+      'target_images': np.zeros((num_scenes, n_targets, h, w, 3), np.uint8),
+      'target_intrinsics': np.array(intr[:, :n_targets]), 'target_world2cam': np.array(eye[:, :n_targets]),
+      'target_depth': np.zeros((num_scenes, n_targets, h, w), np.float32),
+      'origin': np.zeros((num_scenes, 3), np.float32),
+      'boxes': np.zeros((num_scenes, d.max_boxes, 6), np.float32),
+      'labels': np.zeros((num_scenes, d.max_boxes), np.int32),
+      'box_mask': np.zeros((num_scenes, d.max_boxes), bool),
+      'scene_valid': np.ones((num_scenes,), bool),
+  }
+
+
+# ----------------------------------------------------------------------------------------------- optimiser
+
+def lr_schedule(config: ml_collections.ConfigDict, steps_per_epoch: int) -> optax.Schedule:
+  """Step decay: lr until epoch decay_epochs[0], x decay_factor at each listed epoch; optional linear warmup."""
+  o = config.optim
+  boundaries = {int(e * steps_per_epoch): o.decay_factor for e in o.decay_epochs}
+  schedule = optax.piecewise_constant_schedule(o.lr, boundaries)
+  if o.warmup_steps > 0:
+    warmup = optax.linear_schedule(0.0, o.lr, o.warmup_steps)
+    schedule = optax.join_schedules([warmup, schedule], [o.warmup_steps])
+  return schedule
+
+
+def param_labels(params: Any, config: ml_collections.ConfigDict) -> Any:
+  """'frozen' (stem, layer1, every backbone BatchNorm), 'backbone' (lr x backbone_lr_mult) or 'default'."""
+  frozen = resnet.frozen_param_mask(params['backbone'], config.model.backbone.frozen_stages)
+  labels = jax.tree.map(lambda _: 'default', params)
+  labels = dict(labels)
+  labels['backbone'] = jax.tree.map(lambda f: 'frozen' if f else 'backbone', frozen)
+  return labels
+
+
+def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epoch: int
+                   ) -> optax.GradientTransformation:
+  """AdamW (decoupled decay on every trained parameter, as torch's AdamW), backbone lr x0.1, frozen parameters
+  neither updated nor counted in the gradient norm, global-norm clipping, step decay."""
+  o = config.optim
+  schedule = lr_schedule(config, steps_per_epoch)
+  labels = param_labels(params, config)
+  frozen = jax.tree.map(lambda l: l == 'frozen', labels)
+
+  def adamw(scale):
+    return optax.adamw(lambda step: schedule(step) * scale, b1=o.b1, b2=o.b2, eps=o.eps,
+                       weight_decay=o.weight_decay)
+
+  return optax.chain(
+      optax.masked(optax.set_to_zero(), frozen),  # before clipping: frozen grads are not in the norm
+      optax.clip_by_global_norm(o.grad_clip_norm),
+      optax.multi_transform({'default': adamw(1.0), 'backbone': adamw(o.backbone_lr_mult),
+                             'frozen': optax.set_to_zero()}, labels))
+
+
+# ----------------------------------------------------------------------------------------------- state
+
+def init_state(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation,
+               mesh, seed: int | None = None) -> TrainState:
+  """Creates the replicated train state directly with its sharding (shapes from jax.eval_shape)."""
+  seed = config.seed if seed is None else seed
+  batch = jax.tree.map(jnp.asarray, example_batch(config, 1, train=True))
+
+  def init_fn(key):
+    param_key, nerf_key, run_key = jax.random.split(key, 3)
+    variables = model.init({'params': param_key, 'nerf': nerf_key}, batch, train=True)
+    params = variables['params']
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                      batch_stats=variables.get('batch_stats', {}), opt_state=tx.init(params),
+                      rng=jax.random.key_data(run_key))
+
+  key = jax.random.key(seed, impl=config.rng_impl)
+  abstract = jax.eval_shape(init_fn, key)
+  shardings = jax.tree.map(lambda _: sharding.replicated(mesh), abstract)
+  return jax.jit(init_fn, out_shardings=shardings)(key)
+
+
+def init_variables(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet | None = None, seed: int = 0,
+                   abstract: bool = False) -> dict:
+  """Freshly initialised variables {'params', 'batch_stats'} of the model (no optimiser), e.g. for research use;
+  with `abstract`, only their shapes (jax.eval_shape, nothing computed)."""
+  model = create_model(config) if model is None else model
+  batch = jax.tree.map(jnp.asarray, example_batch(config, 1, train=True))
+  init = lambda k: model.init({'params': k, 'nerf': k}, batch, train=True)
+  key = jax.random.key(seed, impl=config.rng_impl)
+  return jax.eval_shape(init, key) if abstract else jax.jit(init)(key)
+
+
+# ----------------------------------------------------------------------------------------------- the step
+
+def make_train_step(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation,
+                    mesh, donate: bool = True):
+  """The jitted data-parallel step `(state, batch) -> (state, metrics)`.
+
+  The inner function is the per-device step (one device's scenes); jax.shard_map maps it over the ('data',) mesh:
+  gradients, BatchNorm running statistics and metrics are averaged over 'data'. A step whose loss is not finite
+  leaves params, statistics and optimiser state as they were (only `step` advances), so the loop can stop with
+  the last good state intact.
+  """
+  axis = sharding.DATA_AXIS
+
+  def per_device_step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+    key = jax.random.wrap_key_data(state.rng, impl=config.rng_impl)
+    key = jax.random.fold_in(jax.random.fold_in(key, state.step), lax.axis_index(axis))
+
+    def loss_fn(params):
+      outputs, mutated = model.apply({'params': params, 'batch_stats': state.batch_stats}, batch, train=True,
+                                     rngs={'nerf': key}, mutable=['batch_stats'])
+      terms = objective.compute_losses(outputs, batch, config, axis_name=axis)
+      return terms['total'], (terms, mutated['batch_stats'])
+
+    grads, (terms, batch_stats) = jax.grad(loss_fn, has_aux=True)(state.params)
+    grads = lax.pmean(grads, axis)
+    batch_stats = lax.pmean(batch_stats, axis)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = lax.pmean(terms, axis)
+    metrics['grad_norm'] = optax.global_norm(grads)
+    finite = jnp.isfinite(metrics['total'])
+    keep = lambda new, old: jnp.where(finite, new, old)
+    new_state = TrainState(step=state.step + 1, params=jax.tree.map(keep, params, state.params),
+                           batch_stats=jax.tree.map(keep, batch_stats, state.batch_stats),
+                           opt_state=jax.tree.map(keep, opt_state, state.opt_state), rng=state.rng)
+    return new_state, metrics
+
+  # check_vma=False: the pure functions (lax.scan carries started from zeros) need not track varying-ness;
+  # every output is made replicated explicitly with lax.pmean.
+  mapped = jax.shard_map(per_device_step, mesh=mesh, in_specs=(P(), P(axis)), out_specs=(P(), P()),
+                         check_vma=False)
+  return jax.jit(mapped, donate_argnums=(0,) if donate else ())
+
+
+# ----------------------------------------------------------------------------------------------- logging
+
+class MetricLogger:
+  """JSONL + TensorBoard (no TensorFlow) on process 0; nothing elsewhere."""
+
+  def __init__(self, workdir: str):
+    self.active = jax.process_index() == 0
+    if not self.active:
+      return
+    from nerfdet_jax import tensorboard  # pylint: disable=g-import-not-at-top
+    self.jsonl = open(os.path.join(workdir, 'metrics.jsonl'), 'a')
+    self.tb = tensorboard.SummaryWriter(workdir)
+
+  def write(self, step: int, metrics: dict[str, float], prefix: str = 'train') -> None:
+    if not self.active:
+      return
+    record = {'step': step, **{f'{prefix}/{k}': v for k, v in metrics.items()}}
+    self.jsonl.write(json.dumps(record) + '\n')
+    self.jsonl.flush()
+    self.tb.scalars({f'{prefix}/{k}': v for k, v in metrics.items() if np.isscalar(v)}, step)
+    self.tb.flush()
+
+  def image(self, tag: str, image: np.ndarray, step: int) -> None:
+    if self.active:
+      self.tb.image(tag, image, step)
+      self.tb.flush()
+
+  def close(self) -> None:
+    if self.active:
+      self.jsonl.close()
+      self.tb.close()
+
+
+def _host_metrics(pending: list[tuple[int, dict]]) -> list[tuple[int, dict[str, float]]]:
+  fetched = jax.device_get([m for _, m in pending])
+  return [(step, {k: float(v) for k, v in m.items()}) for (step, _), m in zip(pending, fetched)]
+
+
+# ----------------------------------------------------------------------------------------------- the loop
+
+def steps_per_epoch(config: ml_collections.ConfigDict, num_train_scenes: int) -> int:
+  """One epoch = data.repeat passes over the training scenes (RepeatDataset), in global batches."""
+  return max(1, math.ceil(num_train_scenes * config.data.repeat / sharding.global_batch_size(config)))
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  """Trains (resuming from the latest checkpoint in `workdir`), evaluates as configured; returns the final
+  evaluation results."""
+  t = config.train
+  sharding.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
+  workdir = os.path.abspath(os.path.expanduser(workdir))
+  ckpt_lib.check_resumable(workdir, config)
+  ckpt_lib.write_config(workdir, config)
+  mesh = sharding.make_mesh()
+
+  num_scenes = pipeline.num_scenes(config, 'train', train=True)
+  spe = steps_per_epoch(config, num_scenes)
+  total_steps = t.num_steps if t.num_steps > 0 else config.optim.epochs * spe
+  eval_every = t.eval_every_epochs * spe if t.eval_every_epochs > 0 else 0
+  logging.info('%d training scenes, %d steps per epoch, %d steps, global batch %d on %d devices', num_scenes, spe,
+               total_steps, sharding.global_batch_size(config), jax.device_count())
+
+  model = create_model(config)
+  tx = make_optimizer(config, init_variables(config, model, abstract=True)['params'], spe)
+  state = init_state(config, model, tx, mesh)
+  train_step = make_train_step(config, model, tx, mesh)
+
+  loader = pipeline.make_loader(config, 'train', train=True)
+  data_iter = iter(loader)
+  checkpoints = ckpt_lib.RunCheckpoints(workdir, keep=t.keep_checkpoints)
+  start = checkpoints.latest_step()
+  if start is not None:
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
+    state = checkpoints.restore(start, abstract, data_iter)
+    logging.info('Resumed from %s', checkpoints.path(start))
+  step = int(jax.device_get(state.step))
+
+  logger = MetricLogger(workdir)
+  progress = tqdm.tqdm(total=total_steps, initial=step, desc='train', dynamic_ncols=True,
+                       disable=jax.process_index() != 0)
+  pending: list[tuple[int, dict]] = []
+  last_good = checkpoints.path(start) if start is not None else None
+  results: dict[str, Any] = {}
+  tick, tick_step = time.time(), step
+  try:
+    while step < total_steps:
+      batch = sharding.device_batch(next(data_iter), mesh)
+      state, metrics = train_step(state, batch)
+      step += 1
+      pending.append((step, metrics))
+      at_checkpoint = step % t.checkpoint_every == 0 or step == total_steps
+      if step % t.log_every == 0 or at_checkpoint:
+        host = _host_metrics(pending)
+        pending = []
+        for s, m in host:
+          if not math.isfinite(m['total']):
+            terms = ', '.join(f'{k}={v:.4g}' for k, v in m.items())
+            raise NonFiniteLossError(
+                f'The loss is not finite at step {s} ({terms}). The state was not updated by that step. '
+                f'Last good checkpoint: {last_good or "none yet"}.')
+        now = time.time()
+        rate = (step - tick_step) / max(now - tick, 1e-9)
+        tick, tick_step = now, step
+        last = dict(host[-1][1], steps_per_second=rate, lr=float(lr_schedule(config, spe)(step - 1)))
+        logger.write(step, last)
+        progress.set_postfix(loss=f'{last["total"]:.4f}', steps_per_s=f'{rate:.3g}')
+      progress.update(1)
+      if at_checkpoint:
+        checkpoints.save(step, state, data_iter)
+        last_good = checkpoints.path(step)
+      if (eval_every and step % eval_every == 0) or step == total_steps:
+        results = _evaluate_and_keep_best(config, model, state, mesh, workdir, step, checkpoints, logger)
+  finally:
+    progress.close()
+    logger.close()
+    checkpoints.close()
+  return results
+
+
+def _evaluate_and_keep_best(config, model, state, mesh, workdir, step, checkpoints, logger) -> dict:
+  variables = {'params': state.params, 'batch_stats': state.batch_stats}
+  out_dir = os.path.join(workdir, 'eval', f'step_{step}')
+  results, _ = eval_lib.evaluate(config, model, variables, mesh, max_scenes=config.train.eval_max_scenes,
+                                 out_dir=out_dir, logger=logger, step=step)
+  scalar = {k: v for k, v in results.items() if isinstance(v, float) and k.startswith(('mAP', 'mAR'))}
+  logger.write(step, scalar, prefix='val')
+  if checkpoints.save_best(step, state, results):
+    logging.info('New best %s = %.4f at step %d', ckpt_lib.BEST_METRIC, results[ckpt_lib.BEST_METRIC], step)
+  return results
