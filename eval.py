@@ -49,6 +49,7 @@ def main(argv):
       if diff:
         raise ckpt_lib.IncompatibleCheckpointError(
             f'--config does not match the model of {workdir!r}:\n{ckpt_lib.format_diff(diff)}')
+  sharding.set_cpu_devices(config.train.cpu_devices)
   sharding.initialize_distributed(config.train.coordinator_address, config.train.num_processes,
                                   config.train.process_id)
   restored = ckpt_lib.restore_variables(state_dir)

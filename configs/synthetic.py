@@ -46,6 +46,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   d.synthetic.render_size = (240, 320)
 
   m.backbone.depth = 18
+  # No pretrained weights are used here: train the whole backbone from scratch, with batch statistics over the
+  # views (a frozen random stem and frozen BatchNorm statistics would cripple it).
+  m.backbone.frozen_stages = -1
+  m.backbone.norm_eval = False
   m.fpn_channels = 64
   m.n_voxels = (32, 32, 12)
   m.voxel_size = (0.2, 0.2, 0.25)       # 6.4 x 6.4 x 3.0 m around (0, 0, 0.5)
@@ -63,6 +67,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
   o.lr = 1e-3
   o.epochs = 12
+  t.cpu_devices = 2                     # the 2-core default machine: 2 devices x 1 scene (~2x the throughput)
   t.log_every = 20
   t.checkpoint_every = 200
   t.eval_every_epochs = 4

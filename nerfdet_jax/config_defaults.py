@@ -59,7 +59,8 @@ def base_config() -> ml_collections.ConfigDict:
   m.dtype = 'float32'                   # 'float32' or 'bfloat16' for backbone, FPN and 3D convolutions
   m.backbone = ml_collections.ConfigDict()
   m.backbone.depth = 50                 # ResNet 18 / 34 / 50 / 101
-  m.backbone.frozen_stages = 1          # stem + layer1 frozen; every backbone BatchNorm frozen (eval mode)
+  m.backbone.frozen_stages = 1          # stem + layer1 frozen (-1: nothing frozen)
+  m.backbone.norm_eval = True           # every backbone BatchNorm frozen (eval mode); False: batch statistics
   m.backbone.pretrained = ''            # a torchvision / timm ResNet .safetensors file; '' = random init
   m.fpn_channels = 256                  # P2 channels (only P2, stride 4, is computed)
   m.feature_stride = 4
@@ -124,6 +125,8 @@ def base_config() -> ml_collections.ConfigDict:
   # ------------------------------------------------------------------ training loop
   c.train = t = ml_collections.ConfigDict()
   t.scenes_per_device = 1
+  t.cpu_devices = 0                     # > 0: split the host CPU into this many JAX devices (data-parallel on
+                                        # CPU cores; XLA's CPU convolutions use few threads each). 0: JAX default
   t.num_steps = -1                      # -1: derived from optim.epochs, data.repeat, dataset size, global batch
   t.log_every = 50
   t.checkpoint_every = 1000

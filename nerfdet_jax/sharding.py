@@ -35,6 +35,23 @@ def initialize_distributed(coordinator_address: str = '', num_processes: int = 1
   jax.distributed.initialize(coordinator_address=address, num_processes=num_processes, process_id=process_id)
 
 
+def set_cpu_devices(count: int) -> None:
+  """Splits the host CPU into `count` JAX devices (0: leave JAX's default). Only the CPU backend is affected.
+
+  Must run before JAX creates its CPU backend; afterwards it is checked instead: a mismatch is an error naming
+  the fix (XLA_FLAGS=--xla_force_host_platform_device_count=N also sets it).
+  """
+  if count <= 0:
+    return
+  try:
+    jax.config.update('jax_num_cpu_devices', count)
+  except RuntimeError:
+    cpus = jax.devices('cpu')
+    if len(cpus) != count and jax.default_backend() == 'cpu':
+      raise ValueError(f'config.train.cpu_devices={count} but JAX already started with {len(cpus)} CPU devices; '
+                       'set it before JAX starts (or set config.train.cpu_devices=0).') from None
+
+
 def make_mesh(devices=None) -> Mesh:
   """A 1-D ('data',) mesh over all (global) devices. Built directly so its axis is Auto (DESIGN.md section 9)."""
   devices = np.asarray(jax.devices() if devices is None else devices)

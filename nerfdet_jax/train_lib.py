@@ -82,8 +82,10 @@ def lr_schedule(config: ml_collections.ConfigDict, steps_per_epoch: int) -> opta
 
 
 def param_labels(params: Any, config: ml_collections.ConfigDict) -> Any:
-  """'frozen' (stem, layer1, every backbone BatchNorm), 'backbone' (lr x backbone_lr_mult) or 'default'."""
-  frozen = resnet.frozen_param_mask(params['backbone'], config.model.backbone.frozen_stages)
+  """'frozen' (by default: the stem, layer1 and every backbone BatchNorm), 'backbone' (lr x backbone_lr_mult) or
+  'default'."""
+  b = config.model.backbone
+  frozen = resnet.frozen_param_mask(params['backbone'], b.frozen_stages, b.norm_eval)
   labels = jax.tree.map(lambda _: 'default', params)
   labels = dict(labels)
   labels['backbone'] = jax.tree.map(lambda f: 'frozen' if f else 'backbone', frozen)
@@ -145,6 +147,38 @@ def init_variables(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet | N
 
 # ----------------------------------------------------------------------------------------------- the step
 
+def step_key(state: TrainState, config: ml_collections.ConfigDict, device_index) -> jax.Array:
+  """The step's rng on one device: fold_in(fold_in(run key, step), device index)."""
+  key = jax.random.wrap_key_data(state.rng, impl=config.rng_impl)
+  return jax.random.fold_in(jax.random.fold_in(key, state.step), device_index)
+
+
+def loss_and_grads(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, params: Any, batch_stats: Any,
+                   batch: dict, key: jax.Array, axis_name: str | None = None) -> tuple[dict, Any, Any]:
+  """Loss terms, gradients and updated BatchNorm statistics for one device's scenes (no cross-device averaging
+  except the positive count, which the head losses average over `axis_name`)."""
+
+  def loss_fn(p):
+    outputs, mutated = model.apply({'params': p, 'batch_stats': batch_stats}, batch, train=True,
+                                   rngs={'nerf': key}, mutable=['batch_stats'])
+    terms = objective.compute_losses(outputs, batch, config, axis_name=axis_name)
+    return terms['total'], (terms, mutated['batch_stats'])
+
+  grads, (terms, new_batch_stats) = jax.grad(loss_fn, has_aux=True)(params)
+  return terms, grads, new_batch_stats
+
+
+def apply_gradients(state: TrainState, tx: optax.GradientTransformation, grads: Any, batch_stats: Any,
+                    finite: jax.Array) -> TrainState:
+  """One optimiser step; where `finite` is False everything but `step` keeps its old value."""
+  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+  keep = lambda new, old: jnp.where(finite, new, old)
+  return TrainState(step=state.step + 1, params=jax.tree.map(keep, params, state.params),
+                    batch_stats=jax.tree.map(keep, batch_stats, state.batch_stats),
+                    opt_state=jax.tree.map(keep, opt_state, state.opt_state), rng=state.rng)
+
+
 def make_train_step(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation,
                     mesh, donate: bool = True):
   """The jitted data-parallel step `(state, batch) -> (state, metrics)`.
@@ -157,27 +191,13 @@ def make_train_step(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, t
   axis = sharding.DATA_AXIS
 
   def per_device_step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
-    key = jax.random.wrap_key_data(state.rng, impl=config.rng_impl)
-    key = jax.random.fold_in(jax.random.fold_in(key, state.step), lax.axis_index(axis))
-
-    def loss_fn(params):
-      outputs, mutated = model.apply({'params': params, 'batch_stats': state.batch_stats}, batch, train=True,
-                                     rngs={'nerf': key}, mutable=['batch_stats'])
-      terms = objective.compute_losses(outputs, batch, config, axis_name=axis)
-      return terms['total'], (terms, mutated['batch_stats'])
-
-    grads, (terms, batch_stats) = jax.grad(loss_fn, has_aux=True)(state.params)
+    key = step_key(state, config, lax.axis_index(axis))
+    terms, grads, batch_stats = loss_and_grads(config, model, state.params, state.batch_stats, batch, key, axis)
     grads = lax.pmean(grads, axis)
     batch_stats = lax.pmean(batch_stats, axis)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
     metrics = lax.pmean(terms, axis)
-    metrics['grad_norm'] = optax.global_norm(grads)
-    finite = jnp.isfinite(metrics['total'])
-    keep = lambda new, old: jnp.where(finite, new, old)
-    new_state = TrainState(step=state.step + 1, params=jax.tree.map(keep, params, state.params),
-                           batch_stats=jax.tree.map(keep, batch_stats, state.batch_stats),
-                           opt_state=jax.tree.map(keep, opt_state, state.opt_state), rng=state.rng)
+    metrics['grad_norm'] = optax.tree.norm(grads)
+    new_state = apply_gradients(state, tx, grads, batch_stats, jnp.isfinite(metrics['total']))
     return new_state, metrics
 
   # check_vma=False: the pure functions (lax.scan carries started from zeros) need not track varying-ness;
@@ -236,6 +256,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   """Trains (resuming from the latest checkpoint in `workdir`), evaluates as configured; returns the final
   evaluation results."""
   t = config.train
+  sharding.set_cpu_devices(t.cpu_devices)
   sharding.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
   workdir = os.path.abspath(os.path.expanduser(workdir))
   ckpt_lib.check_resumable(workdir, config)
@@ -293,6 +314,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
         last = dict(host[-1][1], steps_per_second=rate, lr=float(lr_schedule(config, spe)(step - 1)))
         logger.write(step, last)
         progress.set_postfix(loss=f'{last["total"]:.4f}', steps_per_s=f'{rate:.3g}')
+      if len(pending) > 2:
+        # At most ~2 steps in flight: keeps the progress bar honest and bounds queued device memory (a wait,
+        # not a transfer).
+        pending[-3][1]['total'].block_until_ready()
       progress.update(1)
       if at_checkpoint:
         checkpoints.save(step, state, data_iter)

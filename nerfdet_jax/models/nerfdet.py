@@ -86,9 +86,9 @@ class NeRFDet(nn.Module):
     stride = m.feature_stride
 
     # ---- 2D: ResNet + FPN P2 on every source view.
-    backbone = resnet.ResNet(depth=m.backbone.depth, frozen_stages=m.backbone.frozen_stages, dtype=dtype,
-                             name='backbone')
-    stages = backbone(normalize_images(images.reshape((-1,) + images.shape[2:])))
+    backbone = resnet.ResNet(depth=m.backbone.depth, frozen_stages=m.backbone.frozen_stages,
+                             norm_eval=m.backbone.norm_eval, dtype=dtype, name='backbone')
+    stages = backbone(normalize_images(images.reshape((-1,) + images.shape[2:])), train=train)
     p2 = fpn_lib.FPN(out_channels=m.fpn_channels, dtype=dtype, name='fpn')(stages)
     feat_h, feat_w = p2.shape[1:3]
     if (feat_h, feat_w) != (-(-height // stride), -(-width // stride)):

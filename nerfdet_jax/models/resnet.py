@@ -1,9 +1,10 @@
 """ResNet-18/34/50/101 image backbone in the torchvision layout (stride on the 3x3 conv of Bottleneck).
 
 Images [N, H, W, 3], ImageNet-normalised RGB float -> stage outputs (C2, C3, C4, C5) at strides 4, 8, 16, 32.
-Every BatchNorm is frozen, as the original's `norm_cfg=BN(requires_grad=False)` + `norm_eval=True`: it always
-normalises with its running statistics, which are never updated, and its scale / bias are not trained
-(`frozen_param_mask`). Module names follow torchvision ('conv1', 'bn1', 'layer1_0', ... with 'conv1', 'bn1', ...,
+By default every BatchNorm is frozen, as the original's `norm_cfg=BN(requires_grad=False)` + `norm_eval=True`: it
+always normalises with its running statistics, which are never updated, and its scale / bias are not trained
+(`frozen_param_mask`). `norm_eval=False` (for training from scratch, where there are no pretrained statistics)
+uses batch statistics in training instead, updates the running ones and trains scale / bias outside frozen stages. Module names follow torchvision ('conv1', 'bn1', 'layer1_0', ... with 'conv1', 'bn1', ...,
 'downsample_conv', 'downsample_bn'), so pretrained weights map one to one (`torchvision_name_map`).
 """
 
@@ -54,9 +55,11 @@ def _conv(features: int, kernel: int, stride: int, name: str, dtype) -> nn.Conv:
                  kernel_init=conv_kernel_init, dtype=dtype, param_dtype=jnp.float32, name=name)
 
 
-def _frozen_bn(name: str, dtype) -> nn.BatchNorm:
-  # use_running_average=True always: frozen statistics, identical in training and evaluation.
-  return nn.BatchNorm(use_running_average=True, epsilon=BN_EPS, dtype=dtype, param_dtype=jnp.float32, name=name)
+def _bn(name: str, dtype, batch_stats: bool) -> nn.BatchNorm:
+  # batch_stats False: frozen running statistics, identical in training and evaluation (the original).
+  # PyTorch momentum 0.1 is flax momentum 0.9.
+  return nn.BatchNorm(use_running_average=not batch_stats, momentum=0.9, epsilon=BN_EPS, dtype=dtype,
+                      param_dtype=jnp.float32, name=name)
 
 
 class BasicBlock(nn.Module):
@@ -66,17 +69,19 @@ class BasicBlock(nn.Module):
   stride: int = 1                         # on conv1 and the shortcut
   downsample: bool = False                # projection shortcut (stride != 1 or Cin != planes)
   dtype: jnp.dtype = jnp.float32          # computation dtype; parameters stay float32
+  batch_stats: bool = False               # BatchNorm with batch statistics (training with norm_eval=False)
 
   @nn.compact
   def __call__(self, x: Array) -> Array:
+    norm = lambda name, dtype: _bn(name, dtype, self.batch_stats)
     out = _conv(self.planes, 3, self.stride, 'conv1', self.dtype)(x)
-    out = nn.relu(_frozen_bn('bn1', self.dtype)(out))
+    out = nn.relu(norm('bn1', self.dtype)(out))
     out = _conv(self.planes, 3, 1, 'conv2', self.dtype)(out)
-    out = _frozen_bn('bn2', self.dtype)(out)
+    out = norm('bn2', self.dtype)(out)
     identity = x
     if self.downsample:
       identity = _conv(self.planes, 1, self.stride, 'downsample_conv', self.dtype)(x)
-      identity = _frozen_bn('downsample_bn', self.dtype)(identity)
+      identity = norm('downsample_bn', self.dtype)(identity)
     return nn.relu(out + identity)
 
 
@@ -87,19 +92,21 @@ class Bottleneck(nn.Module):
   stride: int = 1                         # on conv2 (the 3x3) and the shortcut
   downsample: bool = False                # projection shortcut (stride != 1 or Cin != 4 planes)
   dtype: jnp.dtype = jnp.float32          # computation dtype; parameters stay float32
+  batch_stats: bool = False               # BatchNorm with batch statistics (training with norm_eval=False)
 
   @nn.compact
   def __call__(self, x: Array) -> Array:
+    norm = lambda name, dtype: _bn(name, dtype, self.batch_stats)
     out = _conv(self.planes, 1, 1, 'conv1', self.dtype)(x)
-    out = nn.relu(_frozen_bn('bn1', self.dtype)(out))
+    out = nn.relu(norm('bn1', self.dtype)(out))
     out = _conv(self.planes, 3, self.stride, 'conv2', self.dtype)(out)
-    out = nn.relu(_frozen_bn('bn2', self.dtype)(out))
+    out = nn.relu(norm('bn2', self.dtype)(out))
     out = _conv(self.planes * 4, 1, 1, 'conv3', self.dtype)(out)
-    out = _frozen_bn('bn3', self.dtype)(out)
+    out = norm('bn3', self.dtype)(out)
     identity = x
     if self.downsample:
       identity = _conv(self.planes * 4, 1, self.stride, 'downsample_conv', self.dtype)(x)
-      identity = _frozen_bn('downsample_bn', self.dtype)(identity)
+      identity = norm('downsample_bn', self.dtype)(identity)
     return nn.relu(out + identity)
 
 
@@ -113,20 +120,21 @@ class ResNet(nn.Module):
   depth: int = 50                         # 18, 34, 50 or 101
   frozen_stages: int = 1                  # -1: none, 0: stem, i: stem + layer1..layer_i (the original: 1)
   dtype: jnp.dtype = jnp.float32          # computation dtype (bfloat16 allowed); parameters stay float32
+  norm_eval: bool = True                  # frozen BatchNorm statistics (the original); False: batch statistics
 
   @nn.compact
   def __call__(self, images: Array, train: bool = False) -> tuple[Array, Array, Array, Array]:
-    """images: [N, H, W, 3] ImageNet-normalised RGB. `train` is accepted for a uniform call signature: every
-    BatchNorm here is frozen, so training and evaluation compute the same function."""
-    del train
+    """images: [N, H, W, 3] ImageNet-normalised RGB. With norm_eval (the default) every BatchNorm is frozen and
+    `train` changes nothing; otherwise BatchNorms outside the frozen stages use batch statistics when `train`."""
     kind, blocks = _check_depth(self.depth)
     _check_frozen_stages(self.frozen_stages)
     block_cls = BasicBlock if kind == 'basic' else Bottleneck
     expansion = EXPANSION[kind]
 
     x = images.astype(self.dtype)
+    live = lambda stage: train and not self.norm_eval and stage > self.frozen_stages
     x = _conv(64, 7, 2, 'conv1', self.dtype)(x)
-    x = nn.relu(_frozen_bn('bn1', self.dtype)(x))
+    x = nn.relu(_bn('bn1', self.dtype, live(0))(x))
     x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
     if self.frozen_stages == 0:
       x = jax.lax.stop_gradient(x)
@@ -137,7 +145,7 @@ class ResNet(nn.Module):
       for index in range(count):
         block_stride = stride if index == 0 else 1
         downsample = index == 0 and (block_stride != 1 or in_channels != width * expansion)
-        x = block_cls(width, block_stride, downsample, self.dtype, name=f'layer{stage}_{index}')(x)
+        x = block_cls(width, block_stride, downsample, self.dtype, live(stage), name=f'layer{stage}_{index}')(x)
         in_channels = width * expansion
       if stage == self.frozen_stages:
         x = jax.lax.stop_gradient(x)
@@ -187,16 +195,17 @@ def torchvision_name_map(depth: int) -> dict[tuple[str, ...], str]:
   return names
 
 
-def frozen_param_mask(params, frozen_stages: int = 1):
+def frozen_param_mask(params, frozen_stages: int = 1, norm_eval: bool = True):
   """Which backbone parameters the optimiser must leave alone.
 
   Args:
     params: the ResNet's 'params' collection (variables['params']), any pytree keyed by module names.
     frozen_stages: as ResNet.frozen_stages.
+    norm_eval: as ResNet.norm_eval.
 
   Returns:
     A pytree of bools with the structure of `params`: True for the stem ('conv1', 'bn1') when frozen_stages >= 0,
-    everything in layer1..layer_{frozen_stages}, and the scale / bias of every BatchNorm.
+    everything in layer1..layer_{frozen_stages}, and (with norm_eval) the scale / bias of every BatchNorm.
   """
   _check_frozen_stages(frozen_stages)
   frozen_tops = set()
@@ -210,7 +219,7 @@ def frozen_param_mask(params, frozen_stages: int = 1):
       return True
     if top.startswith('layer') and '_' in top and int(top[len('layer'):top.index('_')]) <= frozen_stages:
       return True
-    return any(_is_batch_norm(key) for key in keys[:-1])
+    return norm_eval and any(_is_batch_norm(key) for key in keys[:-1])
 
   return jax.tree_util.tree_map_with_path(frozen, params)
 

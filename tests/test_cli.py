@@ -1,0 +1,170 @@
+"""train.py and eval.py through the command line, as a user runs them, on the tiny synthetic config: a run, its
+checkpoints, resumption (also after SIGKILL, bitwise), refusal of an incompatible config, evaluation files, and
+2 processes (gloo) against 1 process with 2 devices."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from nerfdet_jax import checkpoint as ckpt_lib
+from nerfdet_jax import config_utils
+
+REPO = config_utils.REPO_ROOT
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope='module')
+def data_flags(tmp_path_factory):
+  base = tmp_path_factory.mktemp('cli_data')
+  return [f'--config.data.root={base / "rooms"}', f'--config.data.data_dir={base / "tfds"}']
+
+
+def _env(devices: int = 2, **extra) -> dict:
+  env = dict(os.environ, XLA_FLAGS=f'--xla_force_host_platform_device_count={devices}', JAX_PLATFORMS='cpu',
+             PYTHONUNBUFFERED='1')
+  env.update(extra)
+  return env
+
+
+def _train(workdir, data_flags, *flags, env=None, check=True):
+  cmd = [sys.executable, os.path.join(REPO, 'train.py'), '--config=configs/synthetic.py:tiny',
+         f'--workdir={workdir}', *data_flags, *flags]
+  result = subprocess.run(cmd, cwd=REPO, env=env or _env(), capture_output=True, text=True, timeout=900)
+  if check and result.returncode != 0:
+    raise AssertionError(f'train.py failed ({result.returncode}):\n{result.stderr[-4000:]}')
+  return result
+
+
+def _params(workdir, step):
+  restored = ckpt_lib.restore_variables(os.path.join(workdir, 'checkpoints', str(step), 'state'))
+  assert restored['step'] == step
+  return restored
+
+
+def _assert_trees_equal(a, b, exact=True, **tol):
+  leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
+  assert len(leaves_a) == len(leaves_b) > 0
+  for x, y in zip(leaves_a, leaves_b):
+    if exact:
+      np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    else:
+      np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol)
+
+
+def test_train_resume_refuse_and_evaluate(tmp_path, data_flags):
+  workdir = tmp_path / 'run'
+  first = _train(workdir, data_flags, '--config.train.num_steps=3', '--config.train.checkpoint_every=2')
+  assert sorted(os.listdir(workdir / 'checkpoints')) == ['2', '3']
+  saved = json.loads((workdir / 'config.json').read_text())
+  assert saved['data']['name'] == 'synthetic_rooms' and saved['train']['num_steps'] == 3
+  lines = [json.loads(l) for l in (workdir / 'metrics.jsonl').read_text().splitlines()]
+  train_steps = [l['step'] for l in lines if 'train/total' in l]
+  assert train_steps == [1, 2, 3] and all(np.isfinite(l['train/total']) for l in lines if 'train/total' in l)
+  assert any(name.startswith('events.out.tfevents.') for name in os.listdir(workdir))
+  assert (workdir / 'best').is_dir() and (workdir / 'eval' / 'step_3' / 'results.json').exists()
+  assert 'Resumed' not in first.stderr
+
+  # The same command with more steps resumes from step 3 and continues to 5.
+  second = _train(workdir, data_flags, '--config.train.num_steps=5', '--config.train.checkpoint_every=2')
+  assert 'Resumed from' in second.stderr and str(workdir / 'checkpoints' / '3') in second.stderr
+  assert sorted(os.listdir(workdir / 'checkpoints'), key=int)[-1] == '5'
+  steps = [json.loads(l)['step'] for l in (workdir / 'metrics.jsonl').read_text().splitlines()
+           if 'train/total' in json.loads(l)]
+  assert steps == [1, 2, 3, 4, 5]
+
+  # A different model or recipe is refused, naming the fields.
+  refused = _train(workdir, data_flags, '--config.train.num_steps=6', '--config.optim.lr=0.5',
+                   '--config.model.neck_channels=8', check=False)
+  assert refused.returncode != 0
+  assert 'optim.lr' in refused.stderr and 'model.neck_channels' in refused.stderr
+  # A mistyped override fails before anything runs.
+  typo = _train(tmp_path / 'typo', data_flags, '--config.optim.learning_rate=0.1', check=False)
+  assert typo.returncode != 0 and 'learning_rate' in typo.stderr and not (tmp_path / 'typo').exists()
+
+  # eval.py on the workdir: its own config, the latest checkpoint.
+  result = subprocess.run([sys.executable, os.path.join(REPO, 'eval.py'), f'--ckpt={workdir}'], cwd=REPO,
+                          env=_env(), capture_output=True, text=True, timeout=600)
+  assert result.returncode == 0, result.stderr[-4000:]
+  assert 'Overall' in result.stdout and 'AP_0.25' in result.stdout
+  out = workdir / 'eval_5'
+  results = json.loads((out / 'results.json').read_text())
+  for key in ('mAP_0.25', 'mAP_0.50', 'mAR_0.25', 'mAR_0.50', 'table_AP_0.25', 'chair_rec_0.50'):
+    assert key in results, key
+  assert results['num_scenes'] == 2 and results['step'] == 5
+  predictions = json.loads((out / 'predictions.json').read_text())
+  assert [p['scene_id'] for p in predictions] == ['val_0000', 'val_0001']
+  for p in predictions:
+    assert len(p['boxes']) == len(p['scores']) == len(p['labels']) == len(p['classes'])
+    assert all(len(b) == 6 for b in p['boxes']) and p['scores'] == sorted(p['scores'], reverse=True)
+  # Evaluation views are seeded per scene: a second run gives the same numbers.
+  again = subprocess.run([sys.executable, os.path.join(REPO, 'eval.py'), f'--ckpt={workdir}',
+                          f'--out={tmp_path / "again"}'], cwd=REPO, env=_env(), capture_output=True, text=True,
+                         timeout=600)
+  assert again.returncode == 0, again.stderr[-4000:]
+  assert json.loads((tmp_path / 'again' / 'results.json').read_text()) == results
+
+
+def test_sigkill_and_restart_ends_bitwise_equal(tmp_path, data_flags):
+  flags = ('--config.train.num_steps=6', '--config.train.checkpoint_every=2', '--config.train.log_every=2')
+  _train(tmp_path / 'straight', data_flags, *flags)
+  reference = _params(tmp_path / 'straight', 6)
+
+  killed = tmp_path / 'killed'
+  cmd = [sys.executable, os.path.join(REPO, 'train.py'), '--config=configs/synthetic.py:tiny',
+         f'--workdir={killed}', *data_flags, *flags]
+  proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  deadline = time.time() + 600
+  while not (killed / 'checkpoints' / '4' / 'state').is_dir():
+    assert proc.poll() is None, 'the run ended before its step-4 checkpoint'
+    assert time.time() < deadline
+    time.sleep(0.2)
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  assert not (killed / 'checkpoints' / '6').exists()
+  resumed = _train(killed, data_flags, *flags)
+  assert 'Resumed from' in resumed.stderr
+  final = _params(killed, 6)
+  _assert_trees_equal(final['params'], reference['params'])
+  _assert_trees_equal(final['batch_stats'], reference['batch_stats'])
+
+
+def _free_port() -> int:
+  with socket.socket() as s:
+    s.bind(('127.0.0.1', 0))
+    return s.getsockname()[1]
+
+
+def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
+  flags = ('--config.train.num_steps=2', '--config.train.checkpoint_every=2', '--config.train.log_every=1')
+  _train(tmp_path / 'one', data_flags, *flags)
+  port = _free_port()
+  procs = []
+  for index in range(2):
+    env = _env(devices=1, JAX_COORDINATOR_ADDRESS=f'127.0.0.1:{port}', JAX_NUM_PROCESSES='2',
+               JAX_PROCESS_ID=str(index))
+    cmd = [sys.executable, os.path.join(REPO, 'train.py'), '--config=configs/synthetic.py:tiny',
+           f'--workdir={tmp_path / "two"}', *data_flags, *flags]
+    procs.append(subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True))
+  outputs = [p.communicate(timeout=900) for p in procs]
+  for p, (_, err) in zip(procs, outputs):
+    assert p.returncode == 0, err[-4000:]
+  one, two = _params(tmp_path / 'one', 2), _params(tmp_path / 'two', 2)
+  _assert_trees_equal(two['params'], one['params'], exact=False, rtol=1e-4, atol=1e-6)
+  _assert_trees_equal(two['batch_stats'], one['batch_stats'], exact=False, rtol=1e-4, atol=1e-5)
+  # Both processes saved their data-iterator position; only process 0 wrote logs.
+  data_dir = tmp_path / 'two' / 'checkpoints' / '2' / 'data'
+  assert sorted(os.listdir(data_dir)) == ['process_0-of-2.json', 'process_1-of-2.json']
+  losses = [json.loads(l)['train/total'] for l in (tmp_path / 'two' / 'metrics.jsonl').read_text().splitlines()
+            if 'train/total' in json.loads(l)]
+  ref = [json.loads(l)['train/total'] for l in (tmp_path / 'one' / 'metrics.jsonl').read_text().splitlines()
+         if 'train/total' in json.loads(l)]
+  np.testing.assert_allclose(losses, ref, rtol=1e-5)

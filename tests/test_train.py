@@ -1,0 +1,163 @@
+"""The training step and its pieces on the tiny synthetic config: the schedule, the frozen parameters and the
+backbone learning rate, the data-parallel step against the same scenes run one after the other, and the stop on a
+non-finite loss."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from nerfdet_jax import config_utils
+from nerfdet_jax import sharding
+from nerfdet_jax import train_lib
+from nerfdet_jax.data import builders
+from nerfdet_jax.data import pipeline
+
+
+
+def tiny_config(base, **overrides):
+  config = config_utils.load_config('configs/synthetic.py:tiny')
+  config.unlock()
+  config.data.root = str(base / 'rooms')
+  config.data.data_dir = str(base / 'tfds')
+  for key, value in overrides.items():
+    section, field = key.split('.')
+    setattr(getattr(config, section), field, value)
+  config.lock()
+  return config
+
+
+@pytest.fixture(scope='module')
+def setup(tmp_path_factory):
+  config = tiny_config(tmp_path_factory.mktemp('train'))
+  builders.ensure_prepared(config.data, progress=False)
+  mesh = sharding.make_mesh()
+  assert mesh.size == 2, 'tests/conftest.py gives 2 CPU devices'
+  model = train_lib.create_model(config)
+  tx = train_lib.make_optimizer(config, train_lib.init_variables(config, model, abstract=True)['params'],
+                                steps_per_epoch=10)
+  state = train_lib.init_state(config, model, tx, mesh)
+  step = train_lib.make_train_step(config, model, tx, mesh, donate=False)
+  loader = pipeline.make_loader(config, 'train', train=True, batch_size=2, process_index=0, process_count=1)
+  batch = next(loader)
+  return dict(config=config, mesh=mesh, model=model, tx=tx, state=state, step=step, batch=batch)
+
+
+def test_lr_schedule_steps_at_epochs_8_and_11():
+  config = config_utils.load_config('configs/scannet.py')
+  schedule = train_lib.lr_schedule(config, steps_per_epoch=100)
+  lrs = np.array([schedule(s) for s in (0, 799, 800, 1099, 1100, 1199)])
+  np.testing.assert_allclose(lrs, [2e-4, 2e-4, 2e-5, 2e-5, 2e-6, 2e-6], rtol=1e-6)
+  # 1,201 ScanNet scenes repeated 6 times on 4 devices: ceil(7206 / 4) steps per epoch.
+  config.unlock()
+  config.train.scenes_per_device = 1
+  assert train_lib.steps_per_epoch(config, 1201) == -(-1201 * 6 // jax.device_count())
+
+
+def test_param_labels_follow_the_original_freezing(setup):
+  params = setup['state'].params
+  labels = train_lib.param_labels(params, setup['config'])
+  flat = {'/'.join(str(k.key) for k in path): v for path, v in jax.tree_util.tree_leaves_with_path(labels)}
+  assert flat['backbone/conv1/kernel'] == 'frozen'
+  assert flat['backbone/bn1/scale'] == 'frozen'
+  assert flat['backbone/layer1_0/conv1/kernel'] == 'frozen'
+  assert flat['backbone/layer2_0/conv1/kernel'] == 'backbone'
+  assert flat['backbone/layer4_1/bn2/bias'] == 'frozen'        # every backbone BatchNorm
+  assert all(v == 'default' for k, v in flat.items() if not k.startswith('backbone/'))
+  assert {'neck', 'head', 'gmlp', 'mapping', 'fpn'} <= set(params)
+
+
+def test_frozen_parameters_unchanged_and_backbone_lr_scaled(setup):
+  config, state = setup['config'], setup['state']
+  batch = sharding.device_batch(setup['batch'], setup['mesh'])
+  new, metrics = setup['step'](state, batch)
+  new, metrics = setup['step'](new, batch)
+  assert int(new.step) == 2 and np.isfinite(float(metrics['total']))
+  labels = train_lib.param_labels(state.params, config)
+  deltas = jax.tree.map(lambda a, b: float(jnp.max(jnp.abs(a - b))), new.params, state.params)
+  by_label = {'frozen': [], 'backbone': [], 'default': []}
+  for label, delta in zip(jax.tree.leaves(labels), jax.tree.leaves(deltas)):
+    by_label[label].append(delta)
+  lr = config.optim.lr
+  assert max(by_label['frozen']) == 0.0
+  # Adam moves a parameter by at most ~lr per step (plus weight decay): x0.1 in the backbone.
+  assert 0 < max(by_label['backbone']) <= 2 * lr * config.optim.backbone_lr_mult * 1.01
+  assert 2 * lr * config.optim.backbone_lr_mult * 1.5 < max(by_label['default']) <= 2 * lr * 1.01
+  # Frozen backbone BatchNorm statistics stay; the 3D neck's are updated.
+  same = jax.tree.map(lambda a, b: bool(jnp.all(a == b)), new.batch_stats['backbone'],
+                      state.batch_stats['backbone'])
+  assert all(jax.tree.leaves(same))
+  moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), new.batch_stats['neck'], state.batch_stats['neck'])
+  assert all(jax.tree.leaves(moved))
+
+
+def test_sharded_step_equals_the_scenes_one_after_the_other(setup):
+  """2 devices x 1 scene == each scene alone (with its device's rng), gradients averaged, then one update.
+
+  The positive count of the head losses is averaged across devices (as the original's all-reduce), so the two
+  scenes are built with the same boxes, origin and cameras (the same positives) but different pixels. The step
+  is run with plain SGD (lr 1) so that the update IS the averaged gradient: Adam's first step (~lr * sign(g))
+  would hide gradient errors and amplify rounding.
+  """
+  config, state, model, mesh = setup['config'], setup['state'], setup['model'], setup['mesh']
+  host = {k: v.copy() for k, v in setup['batch'].items()}
+  for key in ('intrinsics', 'world2cam', 'target_intrinsics', 'target_world2cam', 'target_depth', 'origin',
+              'boxes', 'labels', 'box_mask'):
+    host[key][1] = host[key][0]
+  host['images'][1] = 255 - host['images'][0]
+  host['target_images'][1] = host['target_images'][0][..., ::-1]
+  sgd = optax.sgd(1.0)
+  sgd_state = state.replace(opt_state=jax.device_put(sgd.init(state.params), sharding.replicated(mesh)))
+  step = train_lib.make_train_step(config, model, sgd, mesh, donate=False)
+  new, metrics = step(sgd_state, sharding.device_batch(host, mesh))
+
+  arrays = {k: jnp.asarray(v) for k, v in host.items() if k != 'scene_id'}
+  loss_and_grads = jax.jit(lambda p, b, k: train_lib.loss_and_grads(config, model, p, state.batch_stats, b, k))
+  per_scene = [loss_and_grads(state.params, jax.tree.map(lambda x: x[s:s + 1], arrays),
+                              train_lib.step_key(state, config, s)) for s in range(2)]
+  mean = lambda i: jax.tree.map(lambda a, b: (a + b) / 2, per_scene[0][i], per_scene[1][i])
+  terms, grads, stats = mean(0), mean(1), mean(2)
+
+  assert float(per_scene[0][0]['n_pos']) == float(per_scene[1][0]['n_pos']) > 0
+  assert abs(float(per_scene[0][0]['total']) - float(per_scene[1][0]['total'])) > 1e-3   # different scenes
+  for name in ('total', 'cls', 'centerness', 'bbox', 'photometric'):
+    np.testing.assert_allclose(metrics[name], terms[name], rtol=1e-5, err_msg=name)
+  np.testing.assert_allclose(metrics['grad_norm'], optax.tree.norm(grads), rtol=1e-4)
+  # Per parameter: relative error of the update against the averaged gradient (float32 rounding of two
+  # differently compiled programs: ~1e-5; summing instead of averaging, or one device's gradient alone, is ~1).
+  # Gradients that nearly cancel (a BatchNorm bias before another BatchNorm) get an absolute floor.
+  update = jax.tree.map(lambda a, b: a - b, new.params, state.params)
+  floor = 1e-5 * float(optax.tree.norm(grads))
+  for (path, got), want in zip(jax.tree_util.tree_leaves_with_path(update), jax.tree.leaves(grads)):
+    error, size = float(jnp.linalg.norm(got + want)), float(jnp.linalg.norm(want))
+    assert error < 1e-3 * size + floor, (jax.tree_util.keystr(path), error, size)
+  for got, want in zip(jax.tree.leaves(new.batch_stats), jax.tree.leaves(stats)):
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_non_finite_step_keeps_the_state(setup):
+  # A NaN classification bias makes every focal term NaN (the inputs themselves are masked robustly).
+  state = setup['state']
+  params = jax.tree_util.tree_map_with_path(
+      lambda path, x: x * jnp.nan if 'cls_conv' in jax.tree_util.keystr(path) else x, state.params)
+  state = state.replace(params=params)
+  new, metrics = setup['step'](state, sharding.device_batch(setup['batch'], setup['mesh']))
+  assert not np.isfinite(float(metrics['total']))
+  assert int(new.step) == int(state.step) + 1
+  for got, want in zip(jax.tree.leaves((new.params, new.batch_stats, new.opt_state)),
+                       jax.tree.leaves((state.params, state.batch_stats, state.opt_state))):
+    np.testing.assert_array_equal(got, want)
+
+
+def test_training_stops_on_a_non_finite_loss(tmp_path):
+  config = tiny_config(tmp_path, **{'optim.lr': 1e38, 'train.num_steps': 4})
+  config.unlock()
+  config.train.log_every = 1
+  config.train.checkpoint_every = 1
+  config.lock()
+  with pytest.raises(train_lib.NonFiniteLossError) as error:
+    train_lib.train_and_evaluate(config, str(tmp_path / 'run'))
+  message = str(error.value)
+  assert 'step 2' in message and 'cls=' in message and 'bbox=' in message
+  assert str(tmp_path / 'run' / 'checkpoints' / '1') in message
