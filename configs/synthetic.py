@@ -109,6 +109,7 @@ def _tiny(c: ml_collections.ConfigDict) -> None:
   n.color_width = 16
   n.n_rays = 64
   n.n_samples = 16
+  n.min_observed_samples = 3            # of 16 samples (the original's 9 of 64 would leave few rays at 4 views)
   n.render_chunk = 256
   h.nms_pre = 100
   h.max_outputs = 50

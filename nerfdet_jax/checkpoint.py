@@ -28,7 +28,8 @@ BEST_METRIC = 'mAP_0.25'
 RESUMABLE_PREFIXES = (
     'data.root', 'data.data_dir', 'data.worker_count', 'data.worker_buffer_size', 'train.log_every',
     'train.checkpoint_every', 'train.keep_checkpoints', 'train.eval_every_epochs', 'train.eval_max_scenes',
-    'train.coordinator_address', 'train.num_processes', 'train.process_id', 'train.num_steps', 'eval.')
+    'train.coordinator_address', 'train.num_processes', 'train.process_id', 'train.num_steps', 'train.cpu_devices',
+    'eval.', 'model.backbone.pretrained')
 # Fields that change the parameter tree or what a parameter means: eval refuses a --config that differs here.
 MODEL_PREFIXES = ('model.', 'nerf.', 'head.n_classes', 'data.class_names', 'data.image_size')
 
@@ -71,14 +72,14 @@ def config_dict(config: ml_collections.ConfigDict) -> dict:
 
 def diff_configs(saved: dict, current: dict, ignore: tuple[str, ...] = RESUMABLE_PREFIXES,
                  only: tuple[str, ...] | None = None) -> list[tuple[str, Any, Any]]:
-  """Differences [(field, saved, current)] between two config dicts, skipping fields that start with `ignore`
-  (or keeping only those that start with `only`)."""
+  """Differences [(field, saved, current)] between two config dicts: fields that start with `only` (all when None),
+  except those that start with `ignore`."""
   a, b = flatten(_plain(saved)), flatten(_plain(current))
   out = []
   for key in sorted(set(a) | set(b)):
     if only is not None and not key.startswith(only):
       continue
-    if only is None and key.startswith(ignore):
+    if key.startswith(ignore):
       continue
     if a.get(key, '<missing>') != b.get(key, '<missing>'):
       out.append((key, a.get(key, '<missing>'), b.get(key, '<missing>')))
@@ -212,7 +213,14 @@ def resolve_checkpoint(ckpt: str) -> tuple[str, str]:
 
 
 def restore_variables(state_dir: str) -> dict:
-  """Restores {'params', 'batch_stats', 'step'} from a saved train state, as numpy arrays (no target needed)."""
-  restored = ocp.StandardCheckpointer().restore(state_dir)
+  """Restores {'params', 'batch_stats', 'step'} from a saved train state onto this process's first device,
+  whatever the device layout it was saved from (a 4-GPU run evaluates on one CPU)."""
+  checkpointer = ocp.StandardCheckpointer()
+  metadata = checkpointer.metadata(state_dir)
+  tree = getattr(metadata, 'item_metadata', metadata)
+  tree = getattr(tree, 'tree', tree)
+  device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
+  restored = checkpointer.restore(state_dir, target)
   return {'params': restored['params'], 'batch_stats': restored.get('batch_stats', {}),
           'step': int(restored['step'])}

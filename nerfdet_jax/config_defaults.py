@@ -145,6 +145,9 @@ def base_config() -> ml_collections.ConfigDict:
   e.nvs_views = 1                       # held-out target views rendered per scene with --nvs
   e.visualize = 0                       # scenes drawn with --visualize
   e.center_grid = 'none'                # 'none' | 'cameras' | 'depth': place the grid on a custom capture
+  e.visualize_views = 3                 # source views (evenly spread) drawn with boxes per pictured scene
+  e.visualize_score_thr = 0.1           # predictions at or above this score go into pictures and PLY files
+  e.visualize_point_frames = 4          # frames whose depth is back-projected into the PLY / top view
   return c
 
 

@@ -1,5 +1,6 @@
-"""Evaluation: the sharded detection program, the indoor mAP protocol, predictions on disk, and (with `nvs`)
-novel-view synthesis and depth metrics of the NeRF branch on the held-out target views."""
+"""Evaluation: the sharded detection program, the indoor mAP protocol, predictions on disk, (with `nvs`)
+novel-view synthesis and depth metrics of the NeRF branch on the held-out target views, the pictures of a scene
+(views with boxes, top view, PLY; `scene_pictures`), and detection on a custom capture folder (`run_capture`)."""
 
 import json
 import os
@@ -14,10 +15,13 @@ from jax.experimental import multihost_utils
 from jax.sharding import PartitionSpec as P
 
 from nerfdet_jax import boxes as boxes_lib
+from nerfdet_jax import capture
+from nerfdet_jax import config_defaults
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
 from nerfdet_jax import sharding
 from nerfdet_jax import targets
+from nerfdet_jax import visualize as vis
 from nerfdet_jax.data import pipeline
 
 
@@ -58,6 +62,20 @@ def _to_host(tree: Any) -> Any:
   return jax.device_get(tree)
 
 
+def _gather_strings(values) -> list[str]:
+  """Host strings of every process, in process order (collectives carry numbers: utf-8 bytes, zero padded)."""
+  values = [str(v) for v in values]
+  if jax.process_count() == 1:
+    return values
+  width = 256
+  encoded = np.zeros((len(values), width), np.uint8)
+  for i, value in enumerate(values):
+    raw = value.encode()[:width]
+    encoded[i, :len(raw)] = np.frombuffer(raw, np.uint8)
+  gathered = np.asarray(multihost_utils.process_allgather(encoded, tiled=True))
+  return [bytes(row).rstrip(b'\0').decode() for row in gathered]
+
+
 def _gather_host(array: np.ndarray) -> np.ndarray:
   if jax.process_count() > 1:
     return np.asarray(multihost_utils.process_allgather(array, tiled=True))
@@ -66,22 +84,44 @@ def _gather_host(array: np.ndarray) -> np.ndarray:
 
 def evaluate(config: ml_collections.ConfigDict, model, variables: dict, mesh, *, split: str | None = None,
              max_scenes: int = -1, out_dir: str | None = None, nvs: bool = False, logger=None,
-             step: int | None = None) -> tuple[dict[str, Any], list[dict]]:
+             step: int | None = None, visualize: int = 0) -> tuple[dict[str, Any], list[dict]]:
   """Detection mAP (and NVS metrics when `nvs`) over the evaluation split.
 
   Returns (results, predictions): results holds the indoor_map keys (`mAP_0.25`, `<class>_AP_0.25`, ...);
   predictions is one dict per scene (scene_id, boxes [K, 6], scores [K], labels [K]) with only valid detections.
-  When out_dir is given (process 0), writes results.json and predictions.json there.
+  When out_dir is given (process 0), writes results.json and predictions.json there, the pictures of the first
+  `visualize` scenes of process 0 into out_dir/visualize (`scene_pictures`) and, with `nvs`, the rendered views
+  into out_dir/nvs. With a `logger` (train_lib.MetricLogger) and a `step`, the box overlay of the first scene is
+  logged as the image 'val/boxes' at that step.
   """
   split = split or config.data.val_split
   predict = make_predict_fn(config, model, mesh)
   loader = pipeline.make_loader(config, split, train=False)
   class_names = tuple(config.data.class_names)
   predictions, ground_truths, nvs_records = [], [], []
+  pictured, overlay_logged = 0, logger is None or step is None
   for host_batch in loader:
     batch = sharding.device_batch(host_batch, mesh)
     dets = _to_host(predict(variables, batch))
-    scene_ids = _gather_host(np.asarray([str(s) for s in host_batch['scene_id']]))
+    if jax.process_index() == 0 and (pictured < visualize or not overlay_logged):
+      # Pictures of process 0's own scenes, which come first in the detections gathered in process order.
+      for s in range(host_batch['images'].shape[0]):
+        if not host_batch['scene_valid'][s] or (pictured >= visualize and overlay_logged):
+          continue
+        scene = {k: v[s] for k, v in host_batch.items()}
+        keep = np.asarray(dets['valid'][s], bool)
+        prediction = {k: np.asarray(dets[k][s])[keep] for k in ('boxes', 'scores', 'labels')}
+        mask = np.asarray(scene['box_mask'], bool)
+        gt_boxes, gt_labels = scene['boxes'][mask], scene['labels'][mask]
+        if not overlay_logged:
+          pictures = view_pictures(config, scene, prediction, gt_boxes)
+          if pictures:
+            logger.image('val/boxes', np.concatenate(_with_gaps(pictures), axis=1), step)
+          overlay_logged = True
+        if pictured < visualize and out_dir:
+          scene_pictures(config, scene, prediction, gt_boxes, gt_labels, os.path.join(out_dir, 'visualize'))
+          pictured += 1
+    scene_ids = _gather_strings(host_batch['scene_id'])
     scene_valid = _gather_host(host_batch['scene_valid'])
     gt_boxes, gt_labels = _gather_host(host_batch['boxes']), _gather_host(host_batch['labels'])
     gt_mask = _gather_host(host_batch['box_mask'])
@@ -115,13 +155,18 @@ def evaluate(config: ml_collections.ConfigDict, model, variables: dict, mesh, *,
   return results, predictions
 
 
+def prediction_record(prediction: dict, class_names: tuple[str, ...]) -> dict:
+  """The JSON form of one scene's detections: scene_id, boxes [[cx, cy, cz, dx, dy, dz]] (world metres), scores,
+  labels and class names, sorted by score as decoded."""
+  return {'scene_id': prediction['scene_id'], 'boxes': np.round(prediction['boxes'], 5).tolist(),
+          'scores': np.round(prediction['scores'], 5).tolist(), 'labels': prediction['labels'].astype(int).tolist(),
+          'classes': [class_names[int(l)] for l in prediction['labels']]}
+
+
 def write_results(out_dir: str, results: dict, predictions: list[dict], class_names: tuple[str, ...]) -> None:
   os.makedirs(out_dir, exist_ok=True)
   _write_json(os.path.join(out_dir, 'results.json'), results)
-  _write_json(os.path.join(out_dir, 'predictions.json'), [
-      {'scene_id': p['scene_id'], 'boxes': np.round(p['boxes'], 5).tolist(),
-       'scores': np.round(p['scores'], 5).tolist(), 'labels': p['labels'].astype(int).tolist(),
-       'classes': [class_names[int(l)] for l in p['labels']]} for p in predictions])
+  _write_json(os.path.join(out_dir, 'predictions.json'), [prediction_record(p, class_names) for p in predictions])
 
 
 def _write_json(path: str, payload: Any) -> None:
@@ -154,7 +199,9 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
 
 def render_novel_views(config, model, variables, host_batch, out_dir) -> list[dict]:
   """Renders the first config.eval.nvs_views target views of each valid scene of a host batch; returns per-view
-  metric records and writes colour / depth PNGs beside the ground truth into out_dir/nvs."""
+  metric records and writes into out_dir/nvs, per view, `<scene>_view<v>.png` (rendered colour | ground truth |
+  rendered depth [| ground-truth depth] | depth scale in metres, `visualize.nvs_comparison`) and
+  `<scene>_view<v>_depth.png` (uint16 millimetres, rendered | ground truth)."""
   import cv2  # pylint: disable=g-import-not-at-top
   render = make_render_fn(config, model)
   margin = config.nerf.margin
@@ -181,8 +228,174 @@ def render_novel_views(config, model, variables, host_batch, out_dir) -> list[di
         folder = os.path.join(out_dir, 'nvs')
         os.makedirs(folder, exist_ok=True)
         name = f'{record["scene_id"]}_view{v}'
-        cv2.imwrite(os.path.join(folder, f'{name}_rgb.png'),
-                    cv2.cvtColor((np.concatenate([pred, gt], axis=1) * 255).astype(np.uint8), cv2.COLOR_RGB2BGR))
+        title = f'{name}  PSNR {record["psnr"]:.2f} dB  SSIM {record["ssim"]:.3f}'
+        picture = vis.nvs_comparison(pred, gt, np.asarray(out['depth']), gt_depth, title=title)
+        cv2.imwrite(os.path.join(folder, f'{name}.png'), picture[..., ::-1])
         depth_mm = np.concatenate([np.asarray(out['depth']), gt_depth], axis=1) * 1000.0
         cv2.imwrite(os.path.join(folder, f'{name}_depth.png'), np.clip(depth_mm, 0, 65535).astype(np.uint16))
   return records
+
+
+# ----------------------------------------------------------------------------------------------- pictures
+
+def with_eval_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`config` with any config.eval field it lacks (a run saved before the field existed) set to its default."""
+  defaults = config_defaults.base_config().eval
+  missing = [k for k in defaults if k not in config.eval]
+  if not missing:
+    return config
+  config = ml_collections.ConfigDict(config.to_dict())
+  for key in missing:
+    config.eval[key] = defaults[key]
+  config.lock()
+  return config
+
+
+def shown_predictions(prediction: dict, score_thr: float) -> dict:
+  """The detections drawn in pictures and PLY files: those with score >= score_thr (order kept)."""
+  keep = np.asarray(prediction['scores']) >= score_thr
+  return {k: np.asarray(prediction[k])[keep] for k in ('boxes', 'scores', 'labels')}
+
+
+def _with_gaps(images: list[np.ndarray], gap: int = 4) -> list[np.ndarray]:
+  spacer = np.zeros((images[0].shape[0], gap, 3), np.uint8)
+  return [part for image in images for part in (image, spacer)][:-1]
+
+
+def picture_views(config: ml_collections.ConfigDict, num_views: int) -> np.ndarray:
+  """Indices of the source views drawn per scene: config.eval.visualize_views of them, evenly spread."""
+  count = min(num_views, int(config.eval.visualize_views))
+  return capture.even_indices(num_views, count) if count > 0 else np.zeros((0,), np.int64)
+
+
+def view_pictures(config: ml_collections.ConfigDict, scene: dict, prediction: dict, gt_boxes: np.ndarray
+                  ) -> list[np.ndarray]:
+  """The source views `picture_views` of one scene with the shown predictions and the ground truth
+  (`visualize.draw_detections`), each upscaled to at least 320 pixels wide (`visualize.upscale_view`).
+
+  scene: one scene of a host batch (no leading axis: images [V, H, W, 3], intrinsics [V, 3, 3], world2cam
+  [V, 4, 4]); prediction: boxes [K, 6], scores [K], labels [K]; gt_boxes: [G, 6]. Returns [H', W', 3] uint8 RGB.
+  """
+  shown = shown_predictions(prediction, config.eval.visualize_score_thr)
+  pictures = []
+  for k in picture_views(config, scene['images'].shape[0]):
+    image, intrinsics = vis.upscale_view(scene['images'][k], scene['intrinsics'][k])
+    pictures.append(vis.draw_detections(image, scene['world2cam'][k], intrinsics, shown['boxes'], shown['labels'],
+                                        shown['scores'], gt_boxes, tuple(config.data.class_names)))
+  return pictures
+
+
+def target_depth_points(scene: dict, max_points_per_view: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+  """Back-projected, coloured points of the target views of one scene that have depth. Returns [N, 3] world
+  metres and [N, 3] uint8 RGB."""
+  points, colors = [np.zeros((0, 3))], [np.zeros((0, 3), np.uint8)]
+  for v in range(scene['target_images'].shape[0]):
+    depth = scene['target_depth'][v]
+    if not np.any(depth > 0):
+      continue
+    stride = max(1, int(np.ceil(np.sqrt(depth.size / max_points_per_view))))
+    cam2world = np.linalg.inv(np.asarray(scene['target_world2cam'][v], np.float64))
+    view_points, pixels = capture.backproject_depth(depth, scene['target_intrinsics'][v], cam2world, stride)
+    points.append(view_points)
+    colors.append(scene['target_images'][v][pixels[:, 1], pixels[:, 0]])
+  return np.concatenate(points), np.concatenate(colors)
+
+
+def scene_pictures(config: ml_collections.ConfigDict, scene: dict, prediction: dict, gt_boxes: np.ndarray,
+                   gt_labels: np.ndarray, out_dir: str, points: np.ndarray | None = None,
+                   point_colors: np.ndarray | None = None) -> list[str]:
+  """Writes the pictures of one scene into out_dir; returns their paths.
+
+    <scene>_view<k>.png   source view k (`picture_views`) with boxes: predictions with score >=
+                          config.eval.visualize_score_thr in their class colour with name and score, ground truth
+                          thin and white, clipped at the image border and the near plane
+    <scene>_bev.png       top view: grid extent, cameras, depth points, ground truth, predictions
+    <scene>_boxes.ply     the same predictions, then the ground truth, as coloured wireframes, then the points
+
+  Args:
+    scene: one scene of a host batch (no leading axis), with scene_id.
+    prediction: boxes [K, 6], scores [K], labels [K] (valid detections).
+    gt_boxes, gt_labels: [G, 6], [G].
+    points, point_colors: [N, 3] world metres and uint8 RGB; None: back-projected from the target views' depth.
+  """
+  import cv2  # pylint: disable=g-import-not-at-top
+  os.makedirs(out_dir, exist_ok=True)
+  scene_id = str(scene['scene_id'])
+  class_names = tuple(config.data.class_names)
+  shown = shown_predictions(prediction, config.eval.visualize_score_thr)
+  if points is None:
+    points, point_colors = target_depth_points(scene)
+  paths = []
+  for k, picture in zip(picture_views(config, scene['images'].shape[0]),
+                        view_pictures(config, scene, prediction, gt_boxes)):
+    paths.append(os.path.join(out_dir, f'{scene_id}_view{k}.png'))
+    cv2.imwrite(paths[-1], picture[..., ::-1])
+  m = config.model
+  half = np.asarray(m.n_voxels, np.float64) / 2 * np.asarray(m.voxel_size, np.float64)
+  origin = np.asarray(scene['origin'], np.float64)
+  cam2world = np.linalg.inv(np.asarray(scene['world2cam'], np.float64))
+  targets = np.linalg.inv(np.asarray(scene['target_world2cam'], np.float64)) if len(scene['target_world2cam']) else None
+  top, _ = vis.bird_eye_view(cam2world, origin - half, origin + half, shown['boxes'], shown['labels'],
+                             shown['scores'], gt_boxes, class_names, targets, points, point_colors,
+                             title=f'{scene_id}: top view (x right, y up)')
+  paths.append(os.path.join(out_dir, f'{scene_id}_bev.png'))
+  cv2.imwrite(paths[-1], top[..., ::-1])
+  paths.append(os.path.join(out_dir, f'{scene_id}_boxes.ply'))
+  vis.write_boxes_ply(paths[-1], shown['boxes'], shown['labels'], shown['scores'], gt_boxes, class_names,
+                      points, point_colors)
+  return paths
+
+
+# ----------------------------------------------------------------------------------------------- captures
+
+def run_capture(config: ml_collections.ConfigDict, model, variables: dict, folder: str, out_dir: str, *,
+                nvs: bool = False, step: int | None = None) -> dict[str, Any]:
+  """Detection on a custom capture folder (`capture.make_capture_batch`) on one local device; writes into out_dir:
+
+    predictions.json   [one scene record as evaluate writes it, plus origin (the grid centre used)]
+    capture.json       the frames used (sources / targets), the grid placement, the counts, NVS metrics
+    visualize/         the pictures of `scene_pictures` (points from the depth of a few chosen frames)
+    nvs/               with `nvs` and held-out targets, as `render_novel_views`
+
+  Args:
+    config: the run's config; model: train_lib.create_model(config); variables: {'params', 'batch_stats'}
+      (host or device arrays).
+    folder: the capture folder; out_dir: where to write.
+    nvs: also render the held-out target views (config.data.eval_target_views of them).
+    step: the checkpoint's step, recorded in capture.json.
+
+  Returns:
+    The capture.json record (with 'predictions': the scene's detections as numpy arrays).
+  """
+  batch, info = capture.make_capture_batch(config, folder)
+  mesh = sharding.make_mesh(jax.local_devices()[:1])
+  variables = jax.device_put(variables, sharding.replicated(mesh))
+  dets = jax.device_get(make_predict_fn(config, model, mesh)(variables, sharding.device_batch(batch, mesh)))
+  keep = np.asarray(dets['valid'][0], bool)
+  prediction = {'scene_id': info['scene_id'], **{k: np.asarray(dets[k][0])[keep]
+                                                  for k in ('boxes', 'scores', 'labels')}}
+  class_names = tuple(config.data.class_names)
+  os.makedirs(out_dir, exist_ok=True)
+  _write_json(os.path.join(out_dir, 'predictions.json'),
+              [dict(prediction_record(prediction, class_names), origin=np.round(info['origin'], 5).tolist())])
+  scene = {k: v[0] for k, v in batch.items()}
+  pictures = scene_pictures(config, scene, prediction, info['gt_boxes'], info['gt_labels'],
+                            os.path.join(out_dir, 'visualize'), info['points'], info['point_colors'])
+  nvs_records = []
+  if nvs:
+    if batch['target_images'].shape[1] == 0:
+      logging.warning('--nvs: config.data.eval_target_views is 0, so the capture has no held-out view to render.')
+    else:
+      nvs_records = render_novel_views(config, model, variables, batch, out_dir)
+  summary = {
+      'scene_id': info['scene_id'], 'folder': info['folder'], 'step': step, 'num_frames': info['num_frames'],
+      'image_size': list(info['image_size']), 'source_frames': info['source_frames'],
+      'target_frames': info['target_frames'], 'center_grid': info['center_grid'],
+      'origin': np.round(info['origin'], 5).tolist(), 'dataset_scene': info['dataset'],
+      'num_detections': int(keep.sum()),
+      'num_shown': int(np.sum(prediction['scores'] >= config.eval.visualize_score_thr)),
+      'visualize_score_thr': float(config.eval.visualize_score_thr), 'num_ground_truth': len(info['gt_boxes']),
+      'num_points': len(info['points']), 'pictures': [os.path.relpath(p, out_dir) for p in pictures],
+      'nvs': [{k: (float(v) if k != 'scene_id' else v) for k, v in r.items()} for r in nvs_records]}
+  _write_json(os.path.join(out_dir, 'capture.json'), summary)
+  return dict(summary, predictions=prediction)

@@ -23,6 +23,7 @@ from jax.sharding import PartitionSpec as P
 from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import eval_lib
 from nerfdet_jax import objective
+from nerfdet_jax import pretrained
 from nerfdet_jax import sharding
 from nerfdet_jax.data import pipeline
 from nerfdet_jax.models import nerfdet
@@ -114,24 +115,45 @@ def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epo
 
 # ----------------------------------------------------------------------------------------------- state
 
-def init_state(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation,
-               mesh, seed: int | None = None) -> TrainState:
-  """Creates the replicated train state directly with its sharding (shapes from jax.eval_shape)."""
-  seed = config.seed if seed is None else seed
+def _state_init_fn(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation):
   batch = jax.tree.map(jnp.asarray, example_batch(config, 1, train=True))
 
-  def init_fn(key):
+  def init_fn(key, backbone):
     param_key, nerf_key, run_key = jax.random.split(key, 3)
     variables = model.init({'params': param_key, 'nerf': nerf_key}, batch, train=True)
+    if backbone is not None:
+      variables = pretrained.replace_backbone(variables, backbone)
     params = variables['params']
     return TrainState(step=jnp.zeros((), jnp.int32), params=params,
                       batch_stats=variables.get('batch_stats', {}), opt_state=tx.init(params),
                       rng=jax.random.key_data(run_key))
 
+  return init_fn
+
+
+def abstract_state(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation,
+                   mesh) -> TrainState:
+  """The train state's shapes, dtypes and (replicated) shardings, computed without running anything: the target
+  of a checkpoint restore."""
+  key = jax.random.key(config.seed, impl=config.rng_impl)
+  shapes = jax.eval_shape(_state_init_fn(config, model, tx), key, None)
+  return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding.replicated(mesh)), shapes)
+
+
+def init_state(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation,
+               mesh, seed: int | None = None) -> TrainState:
+  """Creates the replicated train state directly with its sharding (shapes from jax.eval_shape).
+
+  With config.model.backbone.pretrained, the file's backbone parameters and BatchNorm statistics replace the
+  initialised ones before the optimiser state is created.
+  """
+  seed = config.seed if seed is None else seed
+  backbone = pretrained.load_backbone(config)   # None without a pretrained file
+  init_fn = _state_init_fn(config, model, tx)
   key = jax.random.key(seed, impl=config.rng_impl)
-  abstract = jax.eval_shape(init_fn, key)
+  abstract = jax.eval_shape(init_fn, key, backbone)
   shardings = jax.tree.map(lambda _: sharding.replicated(mesh), abstract)
-  return jax.jit(init_fn, out_shardings=shardings)(key)
+  return jax.jit(init_fn, out_shardings=shardings)(key, backbone)
 
 
 def init_variables(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet | None = None, seed: int = 0,
@@ -272,16 +294,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
 
   model = create_model(config)
   tx = make_optimizer(config, init_variables(config, model, abstract=True)['params'], spe)
-  state = init_state(config, model, tx, mesh)
   train_step = make_train_step(config, model, tx, mesh)
 
   loader = pipeline.make_loader(config, 'train', train=True)
   data_iter = iter(loader)
   checkpoints = ckpt_lib.RunCheckpoints(workdir, keep=t.keep_checkpoints)
   start = checkpoints.latest_step()
-  if start is not None:
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
-    state = checkpoints.restore(start, abstract, data_iter)
+  if start is None:
+    state = init_state(config, model, tx, mesh)
+  else:
+    state = checkpoints.restore(start, abstract_state(config, model, tx, mesh), data_iter)
     logging.info('Resumed from %s', checkpoints.path(start))
   step = int(jax.device_get(state.step))
 

@@ -144,14 +144,14 @@ def _free_port() -> int:
 
 def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
   flags = ('--config.train.num_steps=2', '--config.train.checkpoint_every=2', '--config.train.log_every=1')
-  _train(tmp_path / 'one', data_flags, *flags)
+  _train(tmp_path / 'one', data_flags, *flags, '--config.train.cpu_devices=2')
   port = _free_port()
   procs = []
   for index in range(2):
     env = _env(devices=1, JAX_COORDINATOR_ADDRESS=f'127.0.0.1:{port}', JAX_NUM_PROCESSES='2',
                JAX_PROCESS_ID=str(index))
     cmd = [sys.executable, os.path.join(REPO, 'train.py'), '--config=configs/synthetic.py:tiny',
-           f'--workdir={tmp_path / "two"}', *data_flags, *flags]
+           f'--workdir={tmp_path / "two"}', *data_flags, *flags, '--config.train.cpu_devices=1']
     procs.append(subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                   text=True))
   outputs = [p.communicate(timeout=900) for p in procs]
