@@ -92,46 +92,8 @@ def _read_intrinsics(path: str) -> np.ndarray:
 def _read_folder(folder: str, load_depth: bool) -> scannet.SceneRecord:
   """A bare capture folder (no dataset around it): frames, poses as given, no boxes."""
   intrinsics = _read_intrinsics(os.path.join(folder, 'intrinsic.txt'))
-  names = sorted({os.path.splitext(f)[0] for f in os.listdir(folder)
-                  if f.endswith(('.jpg', '.txt')) and f != 'intrinsic.txt'}, key=_natural_key)
-  skipped: dict[str, int] = {}
-  frame_names, frames, depth, poses = [], [], [], []
-  for name in names:
-    stem = os.path.join(folder, name)
-    reason, pose = None, None
-    if not os.path.exists(stem + '.txt'):
-      reason = 'no pose file'
-    else:
-      try:
-        pose = np.loadtxt(stem + '.txt', dtype=np.float64)
-      except ValueError:
-        pose = None
-      if pose is None or pose.shape != (4, 4):
-        reason = 'unreadable pose (not 4x4)'
-      elif not np.all(np.isfinite(pose)):
-        reason = 'non-finite pose'
-      elif not os.path.exists(stem + '.jpg'):
-        reason = 'missing jpg'
-    jpg = b''
-    if reason is None:
-      with open(stem + '.jpg', 'rb') as f:
-        jpg = f.read()
-      if not scannet.jpeg_looks_complete(jpg):
-        reason = 'empty or truncated jpg'
-    if reason is not None:
-      skipped[reason] = skipped.get(reason, 0) + 1
-      continue
-    png = b''
-    if load_depth and os.path.exists(stem + '.png'):
-      with open(stem + '.png', 'rb') as f:
-        png = f.read()
-    frame_names.append(name)
-    frames.append(jpg)
-    depth.append(png)
-    poses.append(pose)
-  if skipped:
-    log.warning('%s: skipped %d of %d frames (%s).', folder, sum(skipped.values()), len(names),
-                ', '.join(f'{k}: {v}' for k, v in sorted(skipped.items())))
+  frame_names, frames, depth, poses, skipped = scannet.read_frames(folder, load_depth=load_depth,
+                                                                 sort_key=_natural_key)
   return scannet.SceneRecord(
       scene_id=os.path.basename(folder), frame_names=frame_names, frames=frames, depth=depth,
       cam2world=np.stack(poses) if poses else np.zeros((0, 4, 4)), intrinsics=intrinsics,

@@ -21,14 +21,8 @@ REAL_SCENE = 'scene0000_00'
 
 
 def _config(root, **fields):
-  config = config_utils.load_config('configs/synthetic.py:tiny')
-  config.unlock()
-  config.data.root = str(root)
-  for key, value in fields.items():
-    section, name = key.split('__')
-    setattr(getattr(config, section), name, value)
-  config.lock()
-  return config
+  return config_utils.load_config('configs/synthetic.py:tiny', {
+      'data.root': str(root), **{key.replace('__', '.'): value for key, value in fields.items()}})
 
 
 @pytest.fixture(scope='module')

@@ -59,29 +59,37 @@ def _assert_trees_equal(a, b, exact=True, **tol):
       np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol)
 
 
-def test_train_resume_refuse_and_evaluate(tmp_path, data_flags):
-  workdir = tmp_path / 'run'
-  first = _train(workdir, data_flags, '--config.train.num_steps=3', '--config.train.checkpoint_every=2')
-  assert sorted(os.listdir(workdir / 'checkpoints')) == ['2', '3']
+RESUME_FLAGS = ('--config.train.checkpoint_every=2', '--config.train.log_every=2')
+
+
+@pytest.fixture(scope='module')
+def resumed_run(tmp_path_factory, data_flags):
+  """A run stopped cleanly after 3 steps, then resumed by the same command with 6 steps."""
+  workdir = tmp_path_factory.mktemp('cli_run') / 'run'
+  first = _train(workdir, data_flags, '--config.train.num_steps=3', *RESUME_FLAGS)
+  listing = sorted(os.listdir(workdir / 'checkpoints'), key=int)
+  second = _train(workdir, data_flags, '--config.train.num_steps=6', *RESUME_FLAGS)
+  return workdir, first, second, listing
+
+
+def test_train_resume_refuse_and_evaluate(resumed_run, data_flags, tmp_path):
+  workdir, first, second, listing = resumed_run
+  assert listing == ['2', '3'] and 'Resumed' not in first.stderr
   saved = json.loads((workdir / 'config.json').read_text())
-  assert saved['data']['name'] == 'synthetic_rooms' and saved['train']['num_steps'] == 3
-  lines = [json.loads(l) for l in (workdir / 'metrics.jsonl').read_text().splitlines()]
-  train_steps = [l['step'] for l in lines if 'train/total' in l]
-  assert train_steps == [1, 2, 3] and all(np.isfinite(l['train/total']) for l in lines if 'train/total' in l)
+  assert saved['data']['name'] == 'synthetic_rooms' and saved['train']['num_steps'] == 6
   assert any(name.startswith('events.out.tfevents.') for name in os.listdir(workdir))
   assert (workdir / 'best').is_dir() and (workdir / 'eval' / 'step_3' / 'results.json').exists()
-  assert 'Resumed' not in first.stderr
 
-  # The same command with more steps resumes from step 3 and continues to 5.
-  second = _train(workdir, data_flags, '--config.train.num_steps=5', '--config.train.checkpoint_every=2')
+  # The same command with more steps resumed from step 3 and went on to 6, logging every second step.
   assert 'Resumed from' in second.stderr and str(workdir / 'checkpoints' / '3') in second.stderr
-  assert sorted(os.listdir(workdir / 'checkpoints'), key=int)[-1] == '5'
-  steps = [json.loads(l)['step'] for l in (workdir / 'metrics.jsonl').read_text().splitlines()
-           if 'train/total' in json.loads(l)]
-  assert steps == [1, 2, 3, 4, 5]
+  assert sorted(os.listdir(workdir / 'checkpoints'), key=int)[-1] == '6'
+  lines = [json.loads(l) for l in (workdir / 'metrics.jsonl').read_text().splitlines()]
+  train_lines = [l for l in lines if 'train/total' in l]
+  assert [l['step'] for l in train_lines] == [2, 3, 4, 6]
+  assert all(np.isfinite(l['train/total']) for l in train_lines)
 
   # A different model or recipe is refused, naming the fields.
-  refused = _train(workdir, data_flags, '--config.train.num_steps=6', '--config.optim.lr=0.5',
+  refused = _train(workdir, data_flags, '--config.train.num_steps=7', '--config.optim.lr=0.5',
                    '--config.model.neck_channels=8', check=False)
   assert refused.returncode != 0
   assert 'optim.lr' in refused.stderr and 'model.neck_channels' in refused.stderr
@@ -94,11 +102,11 @@ def test_train_resume_refuse_and_evaluate(tmp_path, data_flags):
                           env=_env(), capture_output=True, text=True, timeout=600)
   assert result.returncode == 0, result.stderr[-4000:]
   assert 'Overall' in result.stdout and 'AP_0.25' in result.stdout
-  out = workdir / 'eval_5'
+  out = workdir / 'eval_6'
   results = json.loads((out / 'results.json').read_text())
   for key in ('mAP_0.25', 'mAP_0.50', 'mAR_0.25', 'mAR_0.50', 'table_AP_0.25', 'chair_rec_0.50'):
     assert key in results, key
-  assert results['num_scenes'] == 2 and results['step'] == 5
+  assert results['num_scenes'] == 2 and results['step'] == 6
   predictions = json.loads((out / 'predictions.json').read_text())
   assert [p['scene_id'] for p in predictions] == ['val_0000', 'val_0001']
   for p in predictions:
@@ -112,14 +120,13 @@ def test_train_resume_refuse_and_evaluate(tmp_path, data_flags):
   assert json.loads((tmp_path / 'again' / 'results.json').read_text()) == results
 
 
-def test_sigkill_and_restart_ends_bitwise_equal(tmp_path, data_flags):
-  flags = ('--config.train.num_steps=6', '--config.train.checkpoint_every=2', '--config.train.log_every=2')
-  _train(tmp_path / 'straight', data_flags, *flags)
-  reference = _params(tmp_path / 'straight', 6)
-
+def test_sigkill_and_restart_ends_bitwise_equal(resumed_run, tmp_path, data_flags):
+  """Killed (SIGKILL) after its step-4 checkpoint and restarted, a run ends with the parameters of the run that
+  was stopped cleanly at step 3 and resumed: bit for bit (same data order, same per-step rng)."""
+  reference = _params(resumed_run[0], 6)
   killed = tmp_path / 'killed'
   cmd = [sys.executable, os.path.join(REPO, 'train.py'), '--config=configs/synthetic.py:tiny',
-         f'--workdir={killed}', *data_flags, *flags]
+         f'--workdir={killed}', *data_flags, '--config.train.num_steps=6', *RESUME_FLAGS]
   proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
   deadline = time.time() + 600
   while not (killed / 'checkpoints' / '4' / 'state').is_dir():
@@ -129,7 +136,7 @@ def test_sigkill_and_restart_ends_bitwise_equal(tmp_path, data_flags):
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   assert not (killed / 'checkpoints' / '6').exists()
-  resumed = _train(killed, data_flags, *flags)
+  resumed = _train(killed, data_flags, '--config.train.num_steps=6', *RESUME_FLAGS)
   assert 'Resumed from' in resumed.stderr
   final = _params(killed, 6)
   _assert_trees_equal(final['params'], reference['params'])

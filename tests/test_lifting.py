@@ -9,19 +9,7 @@ from jax.test_util import check_grads
 from nerfdet_jax import geometry
 from nerfdet_jax import lifting
 from nerfdet_jax.models.gmlp import GeometryMLP
-
-
-def _look_at(eye, target):
-  """world2cam [4, 4] of an OpenCV camera at `eye` looking at `target`, world z up."""
-  forward = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
-  forward /= np.linalg.norm(forward)
-  right = np.cross(forward, [0.0, 0.0, 1.0])
-  right /= np.linalg.norm(right)
-  down = np.cross(forward, right)
-  cam2world = np.eye(4)
-  cam2world[:3, :3] = np.stack([right, down, forward], axis=1)
-  cam2world[:3, 3] = eye
-  return np.linalg.inv(cam2world)
+from tests.helpers import look_at as _look_at
 
 
 def _scene(n_views, height, width, channels, n_points, seed=0, stride=1):

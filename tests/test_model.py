@@ -14,12 +14,8 @@ from nerfdet_jax.data import pipeline
 
 
 def _tiny(tmp_path, *variants):
-  config = config_utils.load_config(':'.join(['configs/synthetic.py', ','.join(('tiny',) + variants)]))
-  config.unlock()
-  config.data.root = str(tmp_path / 'rooms')
-  config.data.data_dir = str(tmp_path / 'tfds')
-  config.lock()
-  return config
+  return config_utils.load_config('configs/synthetic.py:' + ','.join(('tiny',) + variants), {
+      'data.root': str(tmp_path / 'rooms'), 'data.data_dir': str(tmp_path / 'tfds')})
 
 
 @pytest.fixture(scope='module')

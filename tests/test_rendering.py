@@ -9,19 +9,11 @@ from jax.test_util import check_grads
 from nerfdet_jax import lifting
 from nerfdet_jax import rendering
 from nerfdet_jax.models.gmlp import GeometryMLP
+from tests.helpers import look_at
 
 
-def _look_at(eye, target):
-  """world2cam [4, 4] of an OpenCV camera at `eye` looking at `target`, world z up."""
-  forward = np.asarray(target, np.float64) - np.asarray(eye, np.float64)
-  forward /= np.linalg.norm(forward)
-  right = np.cross(forward, [0.0, 0.0, 1.0])
-  right /= np.linalg.norm(right)
-  down = np.cross(forward, right)
-  cam2world = np.eye(4)
-  cam2world[:3, :3] = np.stack([right, down, forward], axis=1)
-  cam2world[:3, 3] = eye
-  return np.linalg.inv(cam2world).astype(np.float32)
+def _look_at32(eye, target):
+  return look_at(eye, target, np.float32)
 
 
 def _intrinsics(height, width, focal_scale=0.9):
@@ -32,7 +24,7 @@ def _intrinsics(height, width, focal_scale=0.9):
 def _sources(n_views=4, height=24, width=32, channels=4, stride=4, seed=0):
   """Source cameras on a circle around the origin, looking at it, with random images and feature maps."""
   rng = np.random.default_rng(seed)
-  world2cam = np.stack([_look_at([3 * np.cos(a), 3 * np.sin(a), 0.8], [0, 0, 0.3])
+  world2cam = np.stack([_look_at32([3 * np.cos(a), 3 * np.sin(a), 0.8], [0, 0, 0.3])
                         for a in np.linspace(0, 2 * np.pi, n_views, endpoint=False) + 0.3])
   intrinsics = np.broadcast_to(_intrinsics(height, width), (n_views, 3, 3)).copy()
   images = rng.uniform(size=(n_views, height, width, 3)).astype(np.float32)
@@ -163,7 +155,7 @@ def test_stratified_samples():
 def _targets(n_views=3, height=12, width=16, seed=0):
   rng = np.random.default_rng(seed)
   images = rng.integers(0, 256, (n_views, height, width, 3), dtype=np.uint8)
-  world2cam = np.stack([_look_at([rng.normal(), rng.normal(), 1.0], [0, 0, 0.5]) for _ in range(n_views)])
+  world2cam = np.stack([_look_at32([rng.normal(), rng.normal(), 1.0], [0, 0, 0.5]) for _ in range(n_views)])
   intrinsics = np.stack([_intrinsics(height, width, s) for s in (0.8, 1.0, 1.2)[:n_views]])
   return images, intrinsics, world2cam
 
@@ -316,7 +308,7 @@ def test_render_rays_observed_and_valid_rules_and_vmap():
 
 def test_render_image_equals_rays_through_pixel_centres():
   images, features, world2cam, intrinsics, stride = _sources(n_views=3)
-  target_world2cam = _look_at([2.0, -2.0, 1.0], [0, 0, 0.3])
+  target_world2cam = _look_at32([2.0, -2.0, 1.0], [0, 0, 0.3])
   target_intrinsics = _intrinsics(6, 8)
 
   def field_fn(points, stats, direction):

@@ -17,15 +17,8 @@ from nerfdet_jax.data import pipeline
 
 
 def tiny_config(base, **overrides):
-  config = config_utils.load_config('configs/synthetic.py:tiny')
-  config.unlock()
-  config.data.root = str(base / 'rooms')
-  config.data.data_dir = str(base / 'tfds')
-  for key, value in overrides.items():
-    section, field = key.split('.')
-    setattr(getattr(config, section), field, value)
-  config.lock()
-  return config
+  return config_utils.load_config('configs/synthetic.py:tiny', {
+      'data.root': str(base / 'rooms'), 'data.data_dir': str(base / 'tfds'), **overrides})
 
 
 @pytest.fixture(scope='module')
@@ -151,11 +144,8 @@ def test_non_finite_step_keeps_the_state(setup):
 
 
 def test_training_stops_on_a_non_finite_loss(tmp_path):
-  config = tiny_config(tmp_path, **{'optim.lr': 1e38, 'train.num_steps': 4})
-  config.unlock()
-  config.train.log_every = 1
-  config.train.checkpoint_every = 1
-  config.lock()
+  config = tiny_config(tmp_path, **{'optim.lr': 1e38, 'train.num_steps': 4, 'train.log_every': 1,
+                                    'train.checkpoint_every': 1})
   with pytest.raises(train_lib.NonFiniteLossError) as error:
     train_lib.train_and_evaluate(config, str(tmp_path / 'run'))
   message = str(error.value)

@@ -211,19 +211,11 @@ def test_shown_predictions_and_old_run_configs():
 # ----------------------------------------------------------------------------------------------- the commands
 
 def _config(base, **fields):
-  config = config_utils.load_config('configs/synthetic.py:tiny')
-  config.unlock()
   # ScanNet's 18 classes for both workdirs (the synthetic ids map into them), so one model serves both.
-  config.data.class_names = config_defaults.SCANNET_CLASSES
-  config.data.nyu40_ids = config_defaults.SCANNET_NYU40_IDS
-  config.head.n_classes = 18
-  config.data.data_dir = str(base / 'tfds')
-  config.eval.visualize_score_thr = 0.0
-  for key, value in fields.items():
-    section, name = key.split('__')
-    setattr(getattr(config, section), name, value)
-  config.lock()
-  return config
+  return config_utils.load_config('configs/synthetic.py:tiny', {
+      'data.class_names': config_defaults.SCANNET_CLASSES, 'data.nyu40_ids': config_defaults.SCANNET_NYU40_IDS,
+      'head.n_classes': 18, 'data.data_dir': str(base / 'tfds'), 'eval.visualize_score_thr': 0.0,
+      **{key.replace('__', '.'): value for key, value in fields.items()}})
 
 
 @pytest.fixture(scope='module')

@@ -158,12 +158,38 @@ def read_scene(root: str, scene_id: str, nyu40_ids: Sequence[int] | None = None,
     log.warning('%s: no %s; using the identity (poses taken as already axis-aligned).', scene_id, align_path)
     axis_align = np.eye(4)
 
-  names = sorted({os.path.splitext(f)[0] for f in os.listdir(scene_dir)
-                  if f.endswith(('.jpg', '.txt')) and f != 'intrinsic.txt'})
+  frame_names, frames, depth, poses, skipped = read_frames(scene_dir, load_depth=load_depth, label=scene_id)
+  poses = [axis_align @ pose for pose in poses]
+
+  boxes, box_ids = _read_boxes(instance_dir, scene_id)
+  if nyu40_ids is None:
+    labels = np.full(len(boxes), -1, np.int32)
+  else:
+    keep, labels = map_labels(box_ids, nyu40_ids)
+    boxes, box_ids, labels = boxes[keep], box_ids[keep], labels[keep]
+  return SceneRecord(
+      scene_id=scene_id, frame_names=frame_names, frames=frames, depth=depth,
+      cam2world=np.stack(poses) if poses else np.zeros((0, 4, 4)), intrinsics=intrinsic[:3, :3].copy(),
+      boxes=boxes, labels=labels, box_nyu40_ids=box_ids, skipped=skipped)
+
+
+def read_frames(folder: str, *, load_depth: bool = True, label: str | None = None, sort_key=None
+                ) -> tuple[list[str], list[bytes], list[bytes], list[np.ndarray], dict[str, int]]:
+  """The usable frames of one folder of NNNNN.jpg / NNNNN.txt (cam2world) / optional NNNNN.png files.
+
+  A frame without a pose file, with an unreadable or non-finite pose, or with a missing, empty or truncated jpg is
+  skipped; a corrupt depth png keeps the frame without depth. Skips are counted in one warning.
+
+  Returns:
+    (frame names, jpg bytes, png bytes (b'' where missing), cam2world [4, 4] float64 as stored, skipped reason ->
+    count), in `sort_key` order of the names (default: plain string order).
+  """
+  names = sorted({os.path.splitext(f)[0] for f in os.listdir(folder)
+                  if f.endswith(('.jpg', '.txt')) and f != 'intrinsic.txt'}, key=sort_key)
   skipped: dict[str, int] = {}
   frame_names, frames, depth, poses = [], [], [], []
   for name in names:
-    stem = os.path.join(scene_dir, name)
+    stem = os.path.join(folder, name)
     reason = None
     pose = _read_matrix(stem + '.txt') if os.path.exists(stem + '.txt') else None
     if not os.path.exists(stem + '.txt'):
@@ -193,22 +219,12 @@ def read_scene(root: str, scene_id: str, nyu40_ids: Sequence[int] | None = None,
     frame_names.append(name)
     frames.append(jpg)
     depth.append(png)
-    poses.append(axis_align @ pose)
+    poses.append(pose)
   if skipped:
     dropped = sum(v for k, v in skipped.items() if not k.startswith('corrupt depth'))
-    log.warning('%s: skipped %d of %d frames (%s).', scene_id, dropped, len(names),
+    log.warning('%s: skipped %d of %d frames (%s).', label or folder, dropped, len(names),
                 ', '.join(f'{k}: {v}' for k, v in sorted(skipped.items())))
-
-  boxes, box_ids = _read_boxes(instance_dir, scene_id)
-  if nyu40_ids is None:
-    labels = np.full(len(boxes), -1, np.int32)
-  else:
-    keep, labels = map_labels(box_ids, nyu40_ids)
-    boxes, box_ids, labels = boxes[keep], box_ids[keep], labels[keep]
-  return SceneRecord(
-      scene_id=scene_id, frame_names=frame_names, frames=frames, depth=depth,
-      cam2world=np.stack(poses) if poses else np.zeros((0, 4, 4)), intrinsics=intrinsic[:3, :3].copy(),
-      boxes=boxes, labels=labels, box_nyu40_ids=box_ids, skipped=skipped)
+  return frame_names, frames, depth, poses, skipped
 
 
 def _read_boxes(instance_dir: str, scene_id: str) -> tuple[np.ndarray, np.ndarray]:
