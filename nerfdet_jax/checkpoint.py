@@ -215,6 +215,7 @@ def resolve_checkpoint(ckpt: str) -> tuple[str, str]:
 def restore_variables(state_dir: str) -> dict:
   """Restores {'params', 'batch_stats', 'step'} from a saved train state onto this process's first device,
   whatever the device layout it was saved from (a 4-GPU run evaluates on one CPU)."""
+  state_dir = os.path.abspath(os.path.expanduser(state_dir))
   checkpointer = ocp.StandardCheckpointer()
   metadata = checkpointer.metadata(state_dir)
   tree = getattr(metadata, 'item_metadata', metadata)
