@@ -174,7 +174,9 @@ def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
   _assert_trees_equal(two['batch_stats'], one['batch_stats'], exact=False, rtol=1e-4, atol=1e-5)
   # Both processes saved their data-iterator position; only process 0 wrote logs.
   data_dir = tmp_path / 'two' / 'checkpoints' / '2' / 'data'
-  assert sorted(os.listdir(data_dir)) == ['process_0-of-2.json', 'process_1-of-2.json']
+  # (orbax may also leave its commit marker, commit_success.txt, beside them.)
+  assert sorted(f for f in os.listdir(data_dir) if f.endswith('.json')) == ['process_0-of-2.json',
+                                                                             'process_1-of-2.json']
   losses = [json.loads(l)['train/total'] for l in (tmp_path / 'two' / 'metrics.jsonl').read_text().splitlines()
             if 'train/total' in json.loads(l)]
   ref = [json.loads(l)['train/total'] for l in (tmp_path / 'one' / 'metrics.jsonl').read_text().splitlines()

@@ -16,14 +16,17 @@ from nerfdet_jax.data import pipeline
 
 
 
-def tiny_config(base, **overrides):
+def tiny_config(base, overrides=None):
   return config_utils.load_config('configs/synthetic.py:tiny', {
-      'data.root': str(base / 'rooms'), 'data.data_dir': str(base / 'tfds'), **overrides})
+      'data.root': str(base / 'rooms'), 'data.data_dir': str(base / 'tfds'), **(overrides or {})})
 
 
 @pytest.fixture(scope='module')
 def setup(tmp_path_factory):
-  config = tiny_config(tmp_path_factory.mktemp('train'))
+  # The synthetic configs train the backbone from scratch; these tests run the original's freezing (stage 1 and
+  # every BatchNorm frozen, as in configs/scannet.py).
+  config = tiny_config(tmp_path_factory.mktemp('train'),
+                       {'model.backbone.frozen_stages': 1, 'model.backbone.norm_eval': True})
   builders.ensure_prepared(config.data, progress=False)
   mesh = sharding.make_mesh()
   assert mesh.size == 2, 'tests/conftest.py gives 2 CPU devices'
@@ -144,8 +147,8 @@ def test_non_finite_step_keeps_the_state(setup):
 
 
 def test_training_stops_on_a_non_finite_loss(tmp_path):
-  config = tiny_config(tmp_path, **{'optim.lr': 1e38, 'train.num_steps': 4, 'train.log_every': 1,
-                                    'train.checkpoint_every': 1})
+  config = tiny_config(tmp_path, {'optim.lr': 1e38, 'train.num_steps': 4, 'train.log_every': 1,
+                                   'train.checkpoint_every': 1})
   with pytest.raises(train_lib.NonFiniteLossError) as error:
     train_lib.train_and_evaluate(config, str(tmp_path / 'run'))
   message = str(error.value)
