@@ -1,0 +1,172 @@
+"""Runs every benchmark, each in its own process, and writes benchmarks/RESULTS.md (plus the raw JSON lines).
+
+  .venv/bin/python benchmarks/run_all.py            # everything at the real sizes (~45 min on 2 cores)
+  .venv/bin/python benchmarks/run_all.py --quick    # a smoke run: synthetic sizes, 1 timed run each (minutes)
+
+Each component runs in a fresh subprocess (benchmarks/components.py), so its peak RSS is its own. The figures of the
+PyTorch original (2 CPU threads, float32, median of 5) are fixed numbers from the performance issue; the ratio
+column is original / ours (above 1: we are faster). The JSON lines go to benchmarks/results.jsonl (or --jsonl).
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+
+import common  # noqa: E402
+
+SCANNET = 'configs/scannet.py'
+SYNTHETIC = 'configs/synthetic.py'
+
+# The original (torch, 2 CPU threads, float32): seconds, and peak memory in GB where it was reported.
+ORIGINAL = {
+    ('backbone', 40, 'fwd'): 6.7, ('backbone', 40, 'fwd_bwd'): 17.0,
+    ('lifting', 20, 'fwd'): 0.63, ('lifting', 40, 'fwd'): 1.24, ('lifting', 100, 'fwd'): 4.45,
+    ('lifting', 20, 'fwd_bwd'): 4.9, ('lifting', 40, 'fwd_bwd'): 15.0,
+    ('opacity', 40, 'fwd'): 0.93, ('opacity', 40, 'fwd_bwd'): 3.1,
+    ('nerf', 40, 'fwd'): 3.0, ('nerf', 40, 'fwd_bwd'): 7.1,
+    ('neck_head', 40, 'fwd'): 1.8, ('neck_head', 40, 'fwd_bwd'): 5.5,
+    ('step', 40, 'step'): 51.5,   # "about 48-55 s"
+}
+ORIGINAL_MEMORY_GB = {('lifting', 20, 'fwd'): 2.0, ('lifting', 40, 'fwd'): 3.5, ('lifting', 100, 'fwd'): 8.3,
+                      ('nerf', 40, 'fwd_bwd'): 3.9}
+
+
+def plan(quick: bool) -> list[dict]:
+  """The runs: component, config, views (0 = the config's), dtype, modes."""
+  if quick:
+    runs = [dict(component=c, config=SYNTHETIC) for c in ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head')]
+    runs += [dict(component='lifting', config=SYNTHETIC, views=v) for v in (20, 40)]
+    runs += [dict(component='step', config=SYNTHETIC)]
+    return runs
+  runs = [dict(component='backbone', config=SCANNET), dict(component='opacity', config=SCANNET),
+          dict(component='neck_head', config=SCANNET)]
+  runs += [dict(component='lifting', config=SCANNET, views=v) for v in (20, 40, 100, 200)]
+  runs += [dict(component='nerf', config=SCANNET, views=v) for v in (20, 40, 100, 200)]
+  runs += [dict(component='backbone', config=SCANNET, dtype='bfloat16'),
+           dict(component='neck_head', config=SCANNET, dtype='bfloat16')]
+  runs += [dict(component='step', config=SCANNET)]
+  runs += [dict(component='step', config=SYNTHETIC), dict(component='step', config=SYNTHETIC, dtype='bfloat16')]
+  return runs
+
+
+def run_one(spec: dict, repeats: int, warmup: int, jsonl: str) -> list[dict]:
+  cmd = [sys.executable, os.path.join(HERE, 'components.py'), f'--component={spec["component"]}',
+         f'--config={spec["config"]}', f'--repeats={repeats}', f'--warmup={warmup}']
+  if spec.get('views'):
+    cmd.append(f'--views={spec["views"]}')
+  if spec.get('dtype'):
+    cmd.append(f'--dtype={spec["dtype"]}')
+  print('$', ' '.join(cmd[1:]), flush=True)
+  start = time.perf_counter()
+  proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False)
+  records = []
+  for line in proc.stdout.splitlines():
+    if line.startswith('{'):
+      records.append(json.loads(line))
+  if proc.returncode != 0:
+    records.append(dict(spec, mode='error', error=proc.stderr[-2000:], returncode=proc.returncode))
+  with open(jsonl, 'a') as f:
+    for record in records:
+      f.write(json.dumps(record) + '\n')
+  print(f'  done in {time.perf_counter() - start:.0f} s: {len(records)} records', flush=True)
+  return records
+
+
+def _gib(value) -> str:
+  return '' if value is None else f'{value / common.GIB:.2f}'
+
+
+def _temp(record) -> int | None:
+  memory = record.get('memory_analysis') or {}
+  return memory.get('temp_bytes')
+
+
+def table(records: list[dict]) -> str:
+  lines = ['| component | config | dtype | views | mode | median s (min-max) | original s | original / ours | '
+           'compile s | peak RSS GiB | XLA temp GiB |', '|' + '---|' * 11]
+  for r in records:
+    if r.get('mode') == 'error':
+      lines.append(f'| {r["component"]} | {r["config"]} | {r.get("dtype", "")} | {r.get("views", "")} | error | '
+                   f'exit {r["returncode"]} | | | | | |')
+      continue
+    if 'skipped' in r:
+      lines.append(f'| {r["component"]} | {r["config"]} | {r["dtype"]} | {r["views"]} | {r["mode"]} | skipped: '
+                   f'{r["skipped"]} | | | {r["compile_s"]} | | {_gib(_temp(r))} |')
+      continue
+    original = ORIGINAL.get((r['component'], r['views'], r['mode'])) if r['config'] == SCANNET else None
+    if r['dtype'] != 'float32':
+      original = None
+    ratio = f'{original / r["median_s"]:.2f}x' if original else ''
+    lines.append(
+        f'| {r["component"]} | {os.path.basename(r["config"])} | {r["dtype"]} | {r["views"]} | {r["mode"]} | '
+        f'{r["median_s"]:.3f} ({r["min_s"]:.3f}-{r["max_s"]:.3f}) | {original or ""} | {ratio} | '
+        f'{r["compile_s"]:.1f} | {_gib(r.get("peak_rss_bytes"))} | {_gib(_temp(r))} |')
+  return '\n'.join(lines)
+
+
+def scaling_table(records: list[dict]) -> str:
+  lines = ['| component | mode | ' + ' | '.join(f'V={v}' for v in (20, 40, 100, 200)) + ' | V=100 / V=20 |',
+           '|' + '---|' * 7]
+  for component in ('lifting', 'nerf'):
+    for mode in ('fwd', 'fwd_bwd'):
+      by_views = {r['views']: r for r in records if r.get('component') == component and r.get('mode') == mode
+                  and r.get('config') == SCANNET and r.get('dtype') == 'float32' and 'median_s' in r}
+      if not by_views:
+        continue
+      cells = []
+      for v in (20, 40, 100, 200):
+        r = by_views.get(v)
+        cells.append('' if r is None else
+                     f'{r["median_s"]:.2f} s, RSS {_gib(r.get("peak_rss_bytes"))}, temp {_gib(_temp(r))} GiB')
+      ratio = ''
+      if 20 in by_views and 100 in by_views and by_views[20].get('peak_rss_bytes'):
+        ratio = (f'RSS {by_views[100]["peak_rss_bytes"] / by_views[20]["peak_rss_bytes"]:.2f}x, temp '
+                 f'{(_temp(by_views[100]) or 0) / max(_temp(by_views[20]) or 1, 1):.2f}x')
+      lines.append(f'| {component} | {mode} | ' + ' | '.join(cells) + f' | {ratio} |')
+  return '\n'.join(lines)
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument('--quick', action='store_true', help='synthetic sizes, 1 timed run, no warm-up')
+  parser.add_argument('--out', default=os.path.join(HERE, 'RESULTS.md'))
+  parser.add_argument('--jsonl', default=os.path.join(HERE, 'results.jsonl'))
+  args = parser.parse_args()
+  repeats, warmup = (1, 0) if args.quick else (5, 1)
+  if os.path.exists(args.jsonl):
+    os.remove(args.jsonl)
+  start = time.time()
+  records = []
+  for spec in plan(args.quick):
+    records += run_one(spec, repeats, warmup, args.jsonl)
+  minutes = (time.time() - start) / 60
+  machine = common.machine()
+  loads = [r.get('load1_before') for r in records if r.get('load1_before') is not None]
+  text = [
+      '# Benchmark results', '',
+      f'Written by `python benchmarks/run_all.py{" --quick" if args.quick else ""}` in {minutes:.0f} min on '
+      f'{time.strftime("%Y-%m-%d")}. Machine: `{json.dumps(machine)}`.',
+      f'1-minute load average before the runs: {min(loads):.2f}-{max(loads):.2f}.' if loads else '',
+      '', f'Median of {repeats} timed runs after {warmup} warm-up; compile time apart. Peak RSS is the process\'s '
+      'high-water mark during the timed runs (inputs included). "XLA temp" is the compiled `memory_analysis()` '
+      'temporary buffer size. The original\'s figures (torch, 2 threads, float32) come from the performance issue; '
+      'original / ours above 1 means faster here.', '', table(records), '',
+      '## Memory in the number of source views (configs/scannet.py sizes)', '',
+      'The original\'s lifting peaks at 2.0 / 3.5 / 8.3 GB at 20 / 40 / 100 views.', '', scaling_table(records), '',
+      f'Raw records: `{os.path.relpath(args.jsonl, REPO)}`.', '']
+  tmp = args.out + '.tmp'
+  with open(tmp, 'w') as f:
+    f.write('\n'.join(text))
+  os.replace(tmp, args.out)
+  print(f'wrote {args.out} ({minutes:.1f} min)')
+
+
+if __name__ == '__main__':
+  main()

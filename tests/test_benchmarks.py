@@ -1,0 +1,57 @@
+"""The benchmark tooling runs (one component of the tiny config, in a subprocess as run_all does) and its report
+computes the ratios to the original's figures correctly. No timings are asserted."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(REPO, 'benchmarks'))
+
+import run_all  # noqa: E402
+
+
+def test_components_lifting_record(tmp_path):
+  out = tmp_path / 'records.jsonl'
+  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=1')
+  proc = subprocess.run([sys.executable, 'benchmarks/components.py', '--component=lifting',
+                         '--config=configs/synthetic.py:tiny', '--repeats=2', '--warmup=0', f'--out={out}'],
+                        cwd=REPO, env=env, capture_output=True, text=True, check=False, timeout=600)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  records = [json.loads(line) for line in out.read_text().splitlines()]
+  assert [r['mode'] for r in records] == ['fwd', 'fwd_bwd']
+  for r in records:
+    assert r['component'] == 'lifting' and len(r['times_s']) == 2
+    assert r['min_s'] <= r['median_s'] <= r['max_s']
+    assert r['memory_analysis']['temp_bytes'] >= 0 and r['compile_s'] > 0
+    assert r['views'] == 4 and r['machine']['backend'] == 'cpu'
+
+
+def _record(component, views, mode, median, temp=1 << 30, rss=2 << 30, dtype='float32'):
+  return dict(component=component, config=run_all.SCANNET, dtype=dtype, views=views, mode=mode, median_s=median,
+              min_s=median * 0.9, max_s=median * 1.1, compile_s=3.0, peak_rss_bytes=rss,
+              memory_analysis={'temp_bytes': temp})
+
+
+def test_report_ratios_and_scaling():
+  records = [_record('lifting', 20, 'fwd', 0.315), _record('lifting', 100, 'fwd', 1.0, temp=3 << 28, rss=3 << 30),
+             _record('nerf', 40, 'fwd_bwd', 7.1 / 4), _record('neck_head', 40, 'fwd', 1.0, dtype='bfloat16')]
+  rows = run_all.table(records).splitlines()[2:]
+  assert '| 0.63 | 2.00x |' in rows[0]             # original 0.63 s / ours 0.315 s
+  assert '| 4.45 | 4.45x |' in rows[1]
+  assert '| 7.1 | 4.00x |' in rows[2]
+  assert '| bfloat16 |' in rows[3] and 'x |' not in rows[3].split('|')[8]   # no ratio for another dtype
+  scaling = run_all.scaling_table(records)
+  assert 'RSS 1.50x, temp 0.75x' in scaling        # V=100 over V=20
+
+
+@pytest.mark.parametrize('quick', [True, False])
+def test_plan_covers_the_issue_sizes(quick):
+  specs = run_all.plan(quick)
+  assert {s['component'] for s in specs} == {'backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'step'}
+  if not quick:
+    for component in ('lifting', 'nerf'):
+      assert sorted(s['views'] for s in specs if s['component'] == component) == [20, 40, 100, 200]
