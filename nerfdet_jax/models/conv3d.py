@@ -11,37 +11,75 @@ function (tests/test_conv3d.py checks values and gradients against a naive loop)
             input channels (one larger 2D convolution instead of k smaller ones; k times the input memory).
   'im2col'  all k^3 shifted copies gathered into patches [.., k^3 * Cin], then one matmul (k^3 times the input memory).
   'taps'    a sum over the k^3 kernel taps of (shifted input) @ kernel[tap]: k^3 matmuls, no patch tensor.
+  'winograd'  Winograd's minimal filtering F(2x2x2, 3x3x3) (Lavin & Gray, 2016): each 4^3 input tile and the
+            kernel are transformed, multiplied channel-wise as 64 matmuls, and the products transformed back to a
+            2^3 output tile: 64 products per 8 outputs instead of 216. Stride-1 3x3x3 convolutions only; other
+            shapes fall back to the direct implementation `auto_conv_impl` names for them on CPU.
+  'winograd4' the same with F(4x4x4, 3x3x3): 216 products per 64 outputs (8x fewer than direct) and a smaller
+            transformed tensor, at the price of larger transform constants (rounding error ~2e-6 relative rms in
+            float32, ~8x that of a direct convolution; F(2, 3)'s is that of a direct convolution).
   'auto'    the fastest measured on the backend in use (benchmarks/conv3d.py): see `auto_conv_impl`.
 
 Padding is symmetric zero padding on all three axes (PyTorch's Conv3d `padding=p`); the output size per axis is
-floor((n + 2p - k) / s) + 1.
+floor((n + 2p - k) / s) + 1. The Winograd implementations compute the same function up to float rounding (the
+transforms are exact in real arithmetic); tests/test_conv3d.py bounds the difference.
 """
 
 from collections.abc import Callable
+import functools
 import math
 
 import flax.linen as nn
 import jax
 from jax import lax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jnp.ndarray
 
-CONV_IMPLS = ('xla', 'slices', 'stack2d', 'im2col', 'taps')
+CONV_IMPLS = ('xla', 'slices', 'stack2d', 'im2col', 'taps', 'winograd', 'winograd4')
 TRANSPOSE_IMPLS = ('xla', 'matmul')
 
 
-def auto_conv_impl(backend: str | None = None) -> str:
-  """What impl='auto' runs on `backend` (default: jax.default_backend()), from benchmarks/conv3d.py.
+def auto_conv_impl(backend: str | None = None, kernel_size: int = 3, strides: int = 1,
+                   dtype: jnp.dtype = jnp.float32, spatial_shape: tuple[int, ...] | None = None) -> str:
+  """What impl='auto' runs for one convolution on `backend` (default: jax.default_backend()).
 
-  GPU / TPU: 'xla'. CPU: 'slices'. On 2 shared (heavily loaded) cores, the whole 3D neck at 40x40x16x256 in train
-  mode took 11.7-12.4 s forward + backward with 'slices', 13.5 s with 'im2col' everywhere and 18 s with 'im2col'
-  on all but the level-0 convolutions; forward alone 2.5-2.7 s with 'slices'. Single convolutions favoured 'im2col'
-  in the backward (XLA's own stride-2 3D backward was 8-9x slower than both), but that did not carry over to the
-  whole neck, and 'im2col' needs a k^3-times-larger temporary (0.7 GB at level 0).
+  GPU / TPU: 'xla' (cuDNN / the TPU convolution emitter). CPU, from benchmarks/conv3d.py and profiles of the
+  whole neck (benchmarks/RESULTS.md):
+    stride-1 3x3x3 with >= 128 F(4, 3) output tiles (the 40 x 40 x 16 level of one scene: 400) -> 'winograd4'
+      in float32, 'winograd' in bfloat16 (F(4, 3)'s constants amplify bfloat16 rounding ~8x);
+    stride-1 3x3x3 with >= 256 F(2, 3) tiles (the 20 x 20 x 8 level: 400) -> 'winograd';
+    smaller stride-1 3x3x3 and strided 3x3x3 -> 'im2col' (at 10 x 10 x 4 x 1024 the Winograd kernel transform,
+      alpha^3 Cin Cout values, costs more than the 27x larger direct matmul saves);
+    1x1x1 -> 'taps' (one matmul of the strided input).
+  XLA:CPU's own 3D convolution is ~15x slower than PyTorch's and its gradient slower still; as 2D convolutions
+  over depth slices ('slices', the previous choice) the forward runs near the machine's matmul speed but the
+  gradient costs 5-7x the forward, while the matmul-based forms keep it near 2x (F(4, 3): 1.0 against 5.7
+  CPU-seconds forward + backward at 40 x 40 x 16 x 256 -> 256).
+
+  Args:
+    backend: 'cpu', 'gpu', 'tpu' (None: the default backend).
+    kernel_size, strides: of the convolution.
+    dtype: its compute dtype.
+    spatial_shape: its output (N, X, Y, Z), batch included, when known (None: taken as large).
   """
   backend = jax.default_backend() if backend is None else backend
-  return 'slices' if backend == 'cpu' else 'xla'
+  if backend != 'cpu':
+    return 'xla'
+  if kernel_size == 1:
+    return 'taps'
+  if kernel_size == 3 and strides == 1:
+    if spatial_shape is None or _winograd_tiles(spatial_shape, 4) >= 128:
+      return 'winograd4' if jnp.dtype(dtype) == jnp.float32 else 'winograd'
+    if _winograd_tiles(spatial_shape, 2) >= 256:
+      return 'winograd'
+  return 'im2col'
+
+
+def _winograd_tiles(shape: tuple[int, ...], tile: int) -> int:
+  """Number of F(tile, 3) output tiles of an output (N, *spatial): N * prod(ceil(size / tile))."""
+  return shape[0] * math.prod(-(-size // tile) for size in shape[1:])
 
 
 def torch_conv_kernel_init(key, shape, dtype=jnp.float32):
@@ -146,9 +184,261 @@ def conv3d_taps(x: Array, kernel: Array, strides: int, padding: int) -> Array:
   return total
 
 
-_CONV_FNS = {'xla': conv3d_xla, 'slices': conv3d_slices, 'stack2d': conv3d_stack2d, 'im2col': conv3d_im2col,
-             'taps': conv3d_taps}
+# Winograd F(m, 3) matrices in 1D: out = AT @ ((G @ g) * (BT @ d)) for an input tile d of m + 2 values and a 3-tap
+# filter g (a correlation, as convolutions in networks); 3D applies each along x, y, z. They are the Toom-Cook
+# construction on interpolation points plus the point at infinity (Lavin & Gray, 2016): F(2, 3) on 0, 1, -1;
+# F(4, 3) on 0, 1, -1, 1/2, -2 rather than the usual 0, +-1, +-2, which halves its float32 rounding error (the
+# point choice of Barabasz et al., 2020).
+_WINOGRAD = {
+    2: (np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float64),
+        np.array([[1, 0, 0], [1 / 2, 1 / 2, 1 / 2], [1 / 2, -1 / 2, 1 / 2], [0, 0, 1]], np.float64),
+        np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float64)),
+    4: (np.array([[1, -3 / 2, -2, 3 / 2, 1, 0], [0, -1, 1 / 2, 5 / 2, 1, 0], [0, 1, -5 / 2, 1 / 2, 1, 0],
+                  [0, -2, -1, 2, 1, 0], [0, 1 / 2, -1, -1 / 2, 1, 0], [0, 1, -3 / 2, -2, 3 / 2, 1]], np.float64),
+        np.array([[1, 0, 0], [1 / 3, 1 / 3, 1 / 3], [-1 / 3, 1 / 3, -1 / 3], [-16 / 15, -8 / 15, -4 / 15],
+                  [1 / 15, -2 / 15, 4 / 15], [0, 0, 1]], np.float64),
+        np.array([[1, 1, 1, 1, 1, 0], [0, 1, -1, 1 / 2, -2, 0], [0, 1, 1, 1 / 4, 4, 0], [0, 1, -1, 1 / 8, -8, 1]],
+                 np.float64)),
+}
 
+
+def _linear_combination(coefficients, parts):
+  """sum_i coefficients[i] * parts[i], skipping zero coefficients and multiplying only by values other than +-1."""
+  total = None
+  for coefficient, part in zip(coefficients, parts):
+    if coefficient == 0:
+      continue
+    term = part if coefficient == 1 else -part if coefficient == -1 else part * float(coefficient)
+    total = term if total is None else total + term
+  return total
+
+
+def _winograd_kernel(kernel: Array, tile: int) -> Array:
+  """kernel [3] * d + [Cin, Cout] -> G g G^T on every axis: [(tile + 2)^d, Cin, Cout], the transformed taps
+  ordered with the LAST spatial axis major (the order `winograd_conv` stacks its input components in)."""
+  _, g, _ = _WINOGRAD[tile]
+  dims = kernel.ndim - 2
+  alpha = tile + 2
+  # One [alpha^d, 3^d] Kronecker matrix applied as a single matmul (a d-factor einsum is several times slower).
+  letters = 'abcdef'[:dims]
+  kron = np.einsum(','.join(f'{p.upper()}{p}' for p in letters) + '->' + letters.upper()[::-1] + letters,
+                   *([g] * dims)).reshape(alpha ** dims, 3 ** dims)
+  cin, cout = kernel.shape[-2], kernel.shape[-1]
+  return (jnp.asarray(kron, kernel.dtype) @ kernel.reshape(3 ** dims, cin * cout)).reshape(alpha ** dims, cin, cout)
+
+
+def winograd_conv(x: Array, kernel: Array, padding: int, tile: int = 2) -> Array:
+  """Stride-1 3^d cross-correlation by Winograd F(tile^d, 3^d), channels-last, d = 2 or 3 spatial axes.
+
+  The input is cut into overlapping (tile + 2)^d tiles at stride `tile` (the output padded up to a multiple of
+  `tile` on each axis, then cropped). The input, kernel and output transforms run in float32 whatever the input
+  dtype; the (tile + 2)^d channel matmuls run in the kernel's dtype with float32 accumulation. Every step is a
+  slice, an add or a matmul, so the gradient (by autodiff) is matmuls too.
+
+  Args:
+    x: [N, *spatial, Cin].
+    kernel: [3] * d + [Cin, Cout].
+    padding: symmetric zero padding on every spatial axis.
+    tile: 2 (F(2, 3)) or 4 (F(4, 3)).
+
+  Returns:
+    [N, *(spatial + 2 padding - 2), Cout] in the kernel's dtype.
+  """
+  bt, _, at = _WINOGRAD[tile]
+  dims = x.ndim - 2
+  alpha = tile + 2
+  n, cin, cout = x.shape[0], x.shape[-1], kernel.shape[-1]
+  spatial = x.shape[1:-1]
+  out_shape = [_out_size(size, 3, 1, padding) for size in spatial]
+  tiles = [-(-size // tile) for size in out_shape]
+  # Pad so that the last tile of each axis is complete: tile * tiles + 2 input positions.
+  x = jnp.pad(x.astype(jnp.float32),
+              ((0, 0),) + tuple((padding, tile * t + 2 - size - padding) for t, size in zip(tiles, spatial))
+              + ((0, 0),))
+  # Input transform BT d along each spatial axis in turn; each stacks its alpha components on a new leading axis,
+  # so the result is [alpha (axis d), ..., alpha (axis 1), N, T_1, ..., T_d, Cin] with no transpose.
+  transformed = x
+  for axis_index, count in enumerate(tiles):
+    axis = 2 * axis_index + 1   # the spatial axis, behind the axis_index leading component axes
+    taps = [_strided(transformed, axis, a, count, tile) for a in range(alpha)]
+    transformed = jnp.stack([_linear_combination(row, taps) for row in bt], axis=0)
+  compute_dtype = kernel.dtype
+  transformed = transformed.reshape(alpha ** dims, -1, cin).astype(compute_dtype)
+  weights = _winograd_kernel(kernel.astype(jnp.float32), tile).astype(compute_dtype)
+  products = lax.dot_general(transformed, weights, (((2,), (1,)), ((0,), (0,))),
+                             preferred_element_type=jnp.float32)
+  products = products.reshape((alpha,) * dims + (n,) + tuple(tiles) + (cout,))
+  for axis in range(dims):
+    parts = [lax.index_in_dim(products, i, axis, keepdims=False) for i in range(alpha)]
+    products = jnp.stack([_linear_combination(row, parts) for row in at], axis=axis)
+  # [tile (axis d), ..., tile (axis 1), N, T_1, ..., T_d, Cout] -> [N, T_1, tile, ..., T_d, tile, Cout].
+  order = [dims] + [axis for i in range(1, dims + 1) for axis in (dims + i, dims - i)] + [2 * dims + 1]
+  out = products.transpose(order).reshape((n,) + tuple(tile * t for t in tiles) + (cout,))
+  return out[(slice(None),) + tuple(slice(0, size) for size in out_shape)].astype(compute_dtype)
+
+
+def conv3d_winograd(x: Array, kernel: Array, strides: int, padding: int, tile: int = 2) -> Array:
+  """Same as `conv3d_xla` for stride-1 3x3x3 kernels, by Winograd F(tile^3, 3^3) (`winograd_conv`); other shapes
+  fall back to the direct implementation that `auto_conv_impl('cpu', ...)` names for them."""
+  k = kernel.shape[0]
+  if k != 3 or strides != 1:
+    fallback = auto_conv_impl('cpu', k, strides)
+    return _CONV_FNS[fallback](x, kernel, strides, padding)
+  return winograd_conv(x, kernel, padding, tile)
+
+
+def conv3d_winograd4(x: Array, kernel: Array, strides: int, padding: int) -> Array:
+  """`conv3d_winograd` with F(4^3, 3^3) tiles."""
+  return conv3d_winograd(x, kernel, strides, padding, tile=4)
+
+
+_CONV_FNS = {'xla': conv3d_xla, 'slices': conv3d_slices, 'stack2d': conv3d_stack2d, 'im2col': conv3d_im2col,
+             'taps': conv3d_taps, 'winograd': conv3d_winograd, 'winograd4': conv3d_winograd4}
+
+
+# ------------------------------------------------------------------------------------------------ 2D
+
+CONV2D_IMPLS = ('xla', 'xla_tapgrad', 'winograd', 'winograd4')
+
+
+def auto_conv2d_impl(backend: str | None = None, kernel_size: int = 3, strides: int = 1,
+                     dtype: jnp.dtype = jnp.float32, spatial_shape: tuple[int, ...] | None = None) -> str:
+  """What impl='auto' runs for one 2D convolution (the backbone's and the FPN's).
+
+  GPU / TPU: 'xla'. CPU: stride-1 3x3 -> 'winograd4' in float32 when the output has at least 128 4x4 tiles over
+  the batch ('winograd' in bfloat16 or below), everything else 'xla_tapgrad'. XLA:CPU's own kernel gradient measured
+  4-10x its forward (the FPN's 3x3 at 60 x 80 x 256 for 40 views: 22 s against 2.2 s); F(4, 3) took the forward
+  + backward of that convolution from 24 to 4.2 CPU-seconds, and of every stride-1 3x3 of ResNet-50 by 2-5x.
+  Arguments as `auto_conv_impl` (spatial_shape: the output (N, H, W)).
+  """
+  backend = jax.default_backend() if backend is None else backend
+  if backend != 'cpu':
+    return 'xla'
+  if kernel_size == 3 and strides == 1:
+    large = spatial_shape is None or _winograd_tiles(spatial_shape, 4) >= 128
+    return 'winograd4' if large and jnp.dtype(dtype) == jnp.float32 else 'winograd'
+  return 'xla_tapgrad'
+
+
+def _conv2d_xla(x: Array, kernel: Array, strides: int, padding: int) -> Array:
+  return lax.conv_general_dilated(x, kernel, (strides, strides), [(padding, padding)] * 2,
+                                  dimension_numbers=('NHWC', 'HWIO', 'NHWC'))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv2d_tapgrad(x: Array, kernel: Array, strides: int, padding: int) -> Array:
+  return _conv2d_xla(x, kernel, strides, padding)
+
+
+def _conv2d_tapgrad_fwd(x, kernel, strides, padding):
+  return _conv2d_xla(x, kernel, strides, padding), (x, kernel)
+
+
+def _conv2d_tapgrad_bwd(strides, padding, residuals, cotangent):
+  x, kernel = residuals
+  kh, kw, cin, cout = kernel.shape
+  n, height, width, _ = x.shape
+  _, out_h, out_w, _ = cotangent.shape
+  flat_cotangent = cotangent.reshape(-1, cout)
+  window = lambda a, b: (slice(None), slice(a, a + strides * (out_h - 1) + 1, strides),
+                         slice(b, b + strides * (out_w - 1) + 1, strides))
+  if strides == 1:
+    # A stride-1 transposed convolution is a forward convolution: XLA's own input gradient is as fast.
+    grad_x = jax.vjp(lambda x: _conv2d_xla(x, kernel, strides, padding), x)[1](cotangent)[0]
+  else:
+    # XLA:CPU's input gradient of a strided convolution (an input-dilated convolution) is several times its
+    # forward; as one matmul to per-tap input gradients and their overlap-add it is close to the forward.
+    tap_grads = (flat_cotangent @ kernel.reshape(kh * kw * cin, cout).T).reshape(n, out_h, out_w, kh * kw, cin)
+    full_h, full_w = height + 2 * padding, width + 2 * padding
+    zero = jnp.zeros((), tap_grads.dtype)
+    grad_padded = None
+    for a in range(kh):
+      for b in range(kw):
+        # Tap (a, b) read x_pad[a + s i, b + s j]: its gradient goes back there (a strided pad; the adds fuse).
+        placed = lax.pad(tap_grads[:, :, :, a * kw + b], zero,
+                         ((0, 0, 0), (a, full_h - a - strides * (out_h - 1) - 1, strides - 1),
+                          (b, full_w - b - strides * (out_w - 1) - 1, strides - 1), (0, 0, 0)))
+        grad_padded = placed if grad_padded is None else grad_padded + placed
+    grad_x = grad_padded[:, padding:padding + height, padding:padding + width].astype(x.dtype)
+  x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+  taps = []
+  for a in range(kh):
+    for b in range(kw):
+      # grad kernel[a, b] = sum over every output position of (input under tap (a, b))^T cotangent.
+      taps.append(lax.dot_general(x[window(a, b)].reshape(-1, cin), flat_cotangent, (((0,), (0,)), ((), ())),
+                                  preferred_element_type=jnp.float32))
+  grad_kernel = jnp.stack(taps).reshape(kernel.shape).astype(kernel.dtype)
+  return grad_x, grad_kernel
+
+
+_conv2d_tapgrad.defvjp(_conv2d_tapgrad_fwd, _conv2d_tapgrad_bwd)
+
+
+def conv2d(x: Array, kernel: Array, strides: int = 1, padding: int = 0, impl: str = 'auto') -> Array:
+  """2D cross-correlation (PyTorch Conv2d semantics, no bias), channels-last, with selectable implementations.
+
+  'xla': lax.conv_general_dilated and its autodiff gradient. 'xla_tapgrad': the same forward and input gradient,
+  the kernel gradient as one matmul per kernel tap (custom VJP); a 1x1 kernel is one matmul outright.
+  'winograd' / 'winograd4': `winograd_conv` for stride-1 3x3 kernels (other shapes as 'xla_tapgrad'). All
+  compute the same function up to float rounding.
+
+  Args:
+    x: [N, H, W, Cin].
+    kernel: [kh, kw, Cin, Cout] (flax nn.Conv's layout).
+    strides: the same stride on both axes.
+    padding: symmetric zero padding on both axes.
+    impl: one of CONV2D_IMPLS or 'auto' (`auto_conv2d_impl`).
+
+  Returns:
+    [N, H', W', Cout] with H' = floor((H + 2 padding - kh) / strides) + 1 (same for W).
+  """
+  if x.ndim != 4 or kernel.ndim != 4 or kernel.shape[2] != x.shape[-1]:
+    raise ValueError(f'conv2d: expected x [N, H, W, Cin] and kernel [kh, kw, Cin, Cout], got x {x.shape} and '
+                     f'kernel {kernel.shape}.')
+  kh, kw = kernel.shape[:2]
+  out_shape = (_out_size(x.shape[1], kh, strides, padding), _out_size(x.shape[2], kw, strides, padding))
+  if min(out_shape) < 1:
+    raise ValueError(f'conv2d: image {x.shape[1:3]} is smaller than kernel {(kh, kw)} with padding {padding}.')
+  impl = _resolve_impl(impl, CONV2D_IMPLS, auto_conv2d_impl(None, kh, strides, x.dtype, (x.shape[0],) + out_shape),
+                       'conv2d')
+  if impl == 'xla':
+    return _conv2d_xla(x, kernel, strides, padding)
+  if impl.startswith('winograd') and (kh, kw, strides) == (3, 3, 1):
+    return winograd_conv(x, kernel, padding, 4 if impl == 'winograd4' else 2)
+  if (kh, kw, padding) == (1, 1, 0):
+    # A 1x1 convolution is one matmul of the (strided) pixels; its gradients are matmuls too.
+    # (2D operands: XLA then contracts the kernel gradient without transposing a whole activation.)
+    pixels = _strided(_strided(x, 1, 0, out_shape[0], strides), 2, 0, out_shape[1], strides)
+    out = pixels.reshape(-1, pixels.shape[-1]) @ kernel[0, 0]
+    return out.reshape(pixels.shape[:-1] + (kernel.shape[-1],))
+  return _conv2d_tapgrad(x, kernel, strides, padding)
+
+
+class Conv2D(nn.Module):
+  """2D convolution with flax nn.Conv's parameters ('kernel' [k, k, Cin, Cout], 'bias' [Cout]) and symmetric
+  padding, computed by `conv2d` (so a checkpoint does not depend on the implementation)."""
+  features: int                           # output channels
+  kernel_size: int = 3                    # square kernel edge k
+  strides: int = 1
+  padding: int = 0                        # symmetric zero padding
+  use_bias: bool = True
+  impl: str = 'auto'                      # one of CONV2D_IMPLS or 'auto'
+  dtype: jnp.dtype = jnp.float32          # computation dtype; parameters stay float32
+  kernel_init: Callable = nn.initializers.lecun_normal()
+  bias_init: Callable = nn.initializers.zeros
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    k = self.kernel_size
+    kernel = self.param('kernel', self.kernel_init, (k, k, x.shape[-1], self.features), jnp.float32)
+    y = conv2d(x.astype(self.dtype), kernel.astype(self.dtype), self.strides, self.padding, self.impl)
+    if self.use_bias:
+      bias = self.param('bias', self.bias_init, (self.features,), jnp.float32)
+      y = y + bias.astype(self.dtype)
+    return y
+
+
+# ------------------------------------------------------------------------------------------------ 3D
 
 def conv3d(x: Array, kernel: Array, strides: int = 1, padding: int = 0, impl: str = 'auto') -> Array:
   """3D cross-correlation (PyTorch Conv3d semantics, no bias), channels-last.
@@ -158,7 +448,8 @@ def conv3d(x: Array, kernel: Array, strides: int = 1, padding: int = 0, impl: st
     kernel: [k, k, k, Cin, Cout] (cubic kernels only).
     strides: the same stride on all three axes.
     padding: symmetric zero padding on all three axes.
-    impl: one of CONV_IMPLS or 'auto' (`auto_conv_impl` for jax.default_backend()).
+    impl: one of CONV_IMPLS or 'auto' (`auto_conv_impl` for jax.default_backend() and this convolution's
+      kernel size, stride, dtype and output size).
 
   Returns:
     [N, X', Y', Z', Cout] with X' = floor((X + 2 padding - k) / strides) + 1 (same for Y, Z).
@@ -169,7 +460,8 @@ def conv3d(x: Array, kernel: Array, strides: int = 1, padding: int = 0, impl: st
                      f'kernel {kernel.shape}.')
   if any(_out_size(n, k, strides, padding) < 1 for n in x.shape[1:4]):
     raise ValueError(f'conv3d: volume {x.shape[1:4]} is smaller than kernel {k} with padding {padding}.')
-  impl = _resolve_impl(impl, CONV_IMPLS, auto_conv_impl(), 'conv3d')
+  out_shape = (x.shape[0],) + tuple(_out_size(n, k, strides, padding) for n in x.shape[1:4])
+  impl = _resolve_impl(impl, CONV_IMPLS, auto_conv_impl(None, k, strides, x.dtype, out_shape), 'conv3d')
   return _CONV_FNS[impl](x, kernel, strides, padding)
 
 

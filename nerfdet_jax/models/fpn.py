@@ -10,6 +10,8 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
+from nerfdet_jax.models.conv3d import Conv2D
+
 Array = jnp.ndarray
 
 # mmdet's xavier_init(distribution='uniform'): gain 1, bias 0.
@@ -51,10 +53,9 @@ class FPN(nn.Module):
   @nn.compact
   def __call__(self, features: Sequence[Array]) -> Array:
     def conv(kernel, name):
-      pad = kernel // 2
-      return nn.Conv(self.out_channels, (kernel, kernel), padding=((pad, pad), (pad, pad)), use_bias=True,
-                     kernel_init=xavier_uniform, bias_init=nn.initializers.zeros, dtype=self.dtype,
-                     param_dtype=jnp.float32, name=name)
+      # nn.Conv's parameters and value, computed by conv3d.conv2d (faster gradients on CPU).
+      return Conv2D(self.out_channels, kernel, padding=kernel // 2, use_bias=True, kernel_init=xavier_uniform,
+                    bias_init=nn.initializers.zeros, dtype=self.dtype, name=name)
 
     # mmdet names: lateral_convs.i / fpn_convs.0.
     laterals = [conv(1, f'lateral_convs_{i}')(x.astype(self.dtype)) for i, x in enumerate(features)]

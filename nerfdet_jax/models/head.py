@@ -1,12 +1,13 @@
 """The FCOS-style 3D detection head (the original's `ScanNetImVoxelHeadV2`), shared across the neck's levels."""
 
+from collections.abc import Callable
 import math
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from nerfdet_jax.models.conv3d import Conv3D
+from nerfdet_jax.models.conv3d import conv3d
 
 Array = jax.Array
 
@@ -42,18 +43,44 @@ class ImVoxelHead(nn.Module):
       raise ValueError(f'ImVoxelHead was built for n_levels={self.n_levels} but got {len(features)} feature '
                        'levels; set n_levels to the number of 3D-neck outputs.')
     normal = nn.initializers.normal(INIT_STD)
-    conv = lambda features, use_bias, name, bias_init=None: Conv3D(
-        features=features, kernel_size=3, use_bias=use_bias, impl=self.conv_impl, dtype=self.dtype,
-        kernel_init=normal, bias_init=bias_init, name=name)
-    centerness_conv = conv(1, False, 'centerness_conv')
-    reg_conv = conv(6, False, 'reg_conv')
+    channels = features[0].shape[-1]
+    # The three convolutions' parameters, under the original's names; they are applied as ONE convolution with
+    # 1 + 6 + K output channels (the same values: output channels are independent), which reads and transforms
+    # each level once instead of three times.
     cls_prior = -math.log((1.0 - CLS_PRIOR_PROB) / CLS_PRIOR_PROB)
-    cls_conv = conv(self.n_classes, True, 'cls_conv', nn.initializers.constant(cls_prior))
+    kernels, biases = [], []
+    for name, width, bias_init in (('centerness_conv', 1, None), ('reg_conv', 6, None),
+                                   ('cls_conv', self.n_classes, nn.initializers.constant(cls_prior))):
+      kernel, bias = _ConvParams(width, channels, normal, bias_init, name=name)()
+      kernels.append(kernel)
+      biases.append(bias if bias is not None else jnp.zeros((width,), jnp.float32))
+    kernel = jnp.concatenate(kernels, axis=-1).astype(self.dtype)
+    bias = jnp.concatenate(biases).astype(self.dtype)
 
     outputs = {'cls': [], 'ctr': [], 'reg': []}
     for level, x in enumerate(features):
       scale = self.param(f'scale_{level}', nn.initializers.ones, (), jnp.float32)
-      outputs['ctr'].append(centerness_conv(x)[..., 0].astype(jnp.float32))
-      outputs['reg'].append(jnp.exp(scale * reg_conv(x).astype(jnp.float32)))
-      outputs['cls'].append(cls_conv(x).astype(jnp.float32))
+      if x.shape[-1] != channels:
+        raise ValueError(f'ImVoxelHead: every level must have {channels} channels (level 0), level {level} has '
+                         f'{x.shape[-1]}.')
+      out = conv3d(x.astype(self.dtype), kernel, 1, 1, self.conv_impl) + bias
+      outputs['ctr'].append(out[..., 0].astype(jnp.float32))
+      outputs['reg'].append(jnp.exp(scale * out[..., 1:7].astype(jnp.float32)))
+      outputs['cls'].append(out[..., 7:].astype(jnp.float32))
     return outputs
+
+
+class _ConvParams(nn.Module):
+  """The parameters of one 3x3x3 Conv3D (same names, shapes and initialisation), returned instead of applied."""
+  features: int                   # output channels
+  in_features: int                # input channels
+  kernel_init: Callable
+  bias_init: Callable | None      # None: no bias
+
+  @nn.compact
+  def __call__(self) -> tuple[Array, Array | None]:
+    kernel = self.param('kernel', self.kernel_init, (3, 3, 3, self.in_features, self.features), jnp.float32)
+    bias = None
+    if self.bias_init is not None:
+      bias = self.param('bias', self.bias_init, (self.features,), jnp.float32)
+    return kernel, bias

@@ -125,7 +125,9 @@ class NeRFDet(nn.Module):
     if m.use_opacity:
       opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride)[0]
       alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics)
-      volume = volume * alpha[..., None]
+      # volume * alpha[..., None], written as an einsum so that alpha's gradient is a batched dot: XLA:CPU ran
+      # the multiply + channel reduction that the broadcast's transpose gives ~25x slower.
+      volume = jnp.einsum('...c,...->...c', volume, alpha)
       outputs['alpha'] = alpha
     else:
       outputs['alpha'] = jnp.ones_like(count)

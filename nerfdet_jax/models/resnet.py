@@ -12,6 +12,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from nerfdet_jax.models.conv3d import Conv2D
+
 Array = jnp.ndarray
 
 # depth -> (block kind, blocks per stage)
@@ -49,10 +51,25 @@ def stage_channels(depth: int) -> tuple[int, ...]:
   return tuple(width * EXPANSION[kind] for width in STAGE_WIDTHS)
 
 
-def _conv(features: int, kernel: int, stride: int, name: str, dtype) -> nn.Conv:
-  pad = kernel // 2
-  return nn.Conv(features, (kernel, kernel), (stride, stride), padding=((pad, pad), (pad, pad)), use_bias=False,
-                 kernel_init=conv_kernel_init, dtype=dtype, param_dtype=jnp.float32, name=name)
+def _conv(features: int, kernel: int, stride: int, name: str, dtype) -> Conv2D:
+  # nn.Conv's parameters and value; conv2d picks a faster implementation per backend (XLA:CPU's own kernel
+  # gradient is several times its forward).
+  return Conv2D(features, kernel, stride, padding=kernel // 2, use_bias=False, kernel_init=conv_kernel_init,
+                dtype=dtype, name=name)
+
+
+def max_pool_3x3_s2(x: Array) -> Array:
+  """nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1))) as the max of 9 strided slices (one fused loop;
+  XLA:CPU's reduce-window is several times slower). x: [N, H, W, C] -> [N, ceil(H / 2), ceil(W / 2), C]."""
+  height, width = x.shape[1:3]
+  out_h, out_w = (height - 1) // 2 + 1, (width - 1) // 2 + 1
+  padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+  out = None
+  for a in range(3):
+    for b in range(3):
+      window = padded[:, a:a + 2 * out_h - 1:2, b:b + 2 * out_w - 1:2]
+      out = window if out is None else jnp.maximum(out, window)
+  return out
 
 
 def _bn(name: str, dtype, batch_stats: bool) -> nn.BatchNorm:
@@ -135,7 +152,7 @@ class ResNet(nn.Module):
     live = lambda stage: train and not self.norm_eval and stage > self.frozen_stages
     x = _conv(64, 7, 2, 'conv1', self.dtype)(x)
     x = nn.relu(_bn('bn1', self.dtype, live(0))(x))
-    x = nn.max_pool(x, (3, 3), (2, 2), padding=((1, 1), (1, 1)))
+    x = max_pool_3x3_s2(x)
     if self.frozen_stages == 0:
       x = jax.lax.stop_gradient(x)
 
