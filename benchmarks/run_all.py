@@ -49,8 +49,9 @@ def plan(quick: bool) -> list[dict]:
           dict(component='neck_head', config=SCANNET)]
   runs += [dict(component='lifting', config=SCANNET, views=v) for v in (20, 40, 100, 200)]
   runs += [dict(component='nerf', config=SCANNET, views=v) for v in (20, 40, 100, 200)]
-  runs += [dict(component='backbone', config=SCANNET, dtype='bfloat16'),
-           dict(component='neck_head', config=SCANNET, dtype='bfloat16')]
+  # bfloat16 against float32, side by side at the synthetic sizes (the component and the whole step).
+  runs += [dict(component=c, config=SYNTHETIC, dtype=t) for c in ('backbone', 'neck_head')
+           for t in ('float32', 'bfloat16')]
   runs += [dict(component='step', config=SCANNET)]
   runs += [dict(component='step', config=SYNTHETIC), dict(component='step', config=SYNTHETIC, dtype='bfloat16')]
   return runs
@@ -133,31 +134,74 @@ def scaling_table(records: list[dict]) -> str:
   return '\n'.join(lines)
 
 
+def step_summary(records: list[dict]) -> str:
+  """The full step beside the sum of the components' forward + backward, ours and the original's."""
+  def find(component, views, mode):
+    for r in records:
+      if (r.get('component'), r.get('views'), r.get('mode'), r.get('config'), r.get('dtype')) == (
+          component, views, mode, SCANNET, 'float32') and 'median_s' in r:
+        return r
+    return None
+  parts = [('backbone', 40), ('lifting', 40), ('opacity', 40), ('nerf', 40), ('neck_head', 40)]
+  ours = [find(c, v, 'fwd_bwd') for c, v in parts]
+  step = find('step', 40, 'step')
+  original_sum = sum(ORIGINAL[(c, v, 'fwd_bwd')] for c, v in parts)
+  lines = []
+  if all(ours):
+    lines.append(f'Sum of the components\' forward + backward at 40 views: ours {sum(r["median_s"] for r in ours):.1f} '
+                 f's, the original\'s {original_sum:.1f} s.')
+  if step:
+    memory = step.get('memory_analysis') or {}
+    lines.append(f'The whole step (40 source + 10 target views at 320 x 240, one device): {step["median_s"]:.1f} s '
+                 f'(the original: about 48-55 s; ratio to 51.5 s: {51.5 / step["median_s"]:.2f}x), peak RSS '
+                 f'{_gib(step.get("process_peak_rss_bytes"))} GiB of the machine\'s 24, XLA total '
+                 f'{_gib(memory.get("total_bytes"))} GiB.')
+  return ' '.join(lines) or 'not measured'
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('--quick', action='store_true', help='synthetic sizes, 1 timed run, no warm-up')
   parser.add_argument('--out', default=os.path.join(HERE, 'RESULTS.md'))
   parser.add_argument('--jsonl', default=os.path.join(HERE, 'results.jsonl'))
+  parser.add_argument('--report_only', action='store_true',
+                      help='rewrite RESULTS.md from the records already in --jsonl, running nothing')
   args = parser.parse_args()
   repeats, warmup = (1, 0) if args.quick else (5, 1)
-  if os.path.exists(args.jsonl):
-    os.remove(args.jsonl)
-  start = time.time()
-  records = []
-  for spec in plan(args.quick):
-    records += run_one(spec, repeats, warmup, args.jsonl)
-  minutes = (time.time() - start) / 60
+  if args.report_only:
+    with open(args.jsonl) as f:
+      records = [json.loads(line) for line in f if line.strip()]
+    minutes = None
+  else:
+    if os.path.exists(args.jsonl):
+      os.remove(args.jsonl)
+    start = time.time()
+    records = []
+    for spec in plan(args.quick):
+      records += run_one(spec, repeats, warmup, args.jsonl)
+    minutes = (time.time() - start) / 60
+    with open(args.jsonl + '.minutes', 'w') as f:
+      f.write(f'{minutes:.1f}\n')
+  if minutes is None and os.path.exists(args.jsonl + '.minutes'):
+    with open(args.jsonl + '.minutes') as f:
+      minutes = float(f.read())
+  timed = [r for r in records if 'repeats' in r]
+  if timed:
+    repeats, warmup = timed[0]['repeats'], timed[0]['warmup']
   machine = common.machine()
   loads = [r.get('load1_before') for r in records if r.get('load1_before') is not None]
   text = [
       '# Benchmark results', '',
-      f'Written by `python benchmarks/run_all.py{" --quick" if args.quick else ""}` in {minutes:.0f} min on '
-      f'{time.strftime("%Y-%m-%d")}. Machine: `{json.dumps(machine)}`.',
+      f'Written by `python benchmarks/run_all.py{" --quick" if args.quick else ""}`'
+      + (f' in {minutes:.0f} min' if minutes is not None else '') + f' on {time.strftime("%Y-%m-%d")}. '
+      f'Machine: `{json.dumps(machine)}`.',
       f'1-minute load average before the runs: {min(loads):.2f}-{max(loads):.2f}.' if loads else '',
       '', f'Median of {repeats} timed runs after {warmup} warm-up; compile time apart. Peak RSS is the process\'s '
       'high-water mark during the timed runs (inputs included). "XLA temp" is the compiled `memory_analysis()` '
       'temporary buffer size. The original\'s figures (torch, 2 threads, float32) come from the performance issue; '
       'original / ours above 1 means faster here.', '', table(records), '',
+      '## The whole training step against its components (configs/scannet.py, float32)', '',
+      step_summary(records), '',
       '## Memory in the number of source views (configs/scannet.py sizes)', '',
       'The original\'s lifting peaks at 2.0 / 3.5 / 8.3 GB at 20 / 40 / 100 views.', '', scaling_table(records), '',
       f'Raw records: `{os.path.relpath(args.jsonl, REPO)}`.', '']
@@ -165,7 +209,7 @@ def main():
   with open(tmp, 'w') as f:
     f.write('\n'.join(text))
   os.replace(tmp, args.out)
-  print(f'wrote {args.out} ({minutes:.1f} min)')
+  print(f'wrote {args.out}' + (f' ({minutes:.1f} min)' if minutes is not None else ''))
 
 
 if __name__ == '__main__':

@@ -68,7 +68,9 @@ def base_config() -> ml_collections.ConfigDict:
   m.voxel_size = (0.16, 0.16, 0.2)      # metres
   m.neck_channels = 128                 # FastIndoorImVoxelNeck out_channels
   m.neck_blocks = (1, 1, 1)
-  m.conv3d_impl = 'auto'                # 'auto' | 'xla' | 'slices' | 'im2col' (all exactly equal in value)
+  m.conv3d_impl = 'auto'                # 'auto' (per backend and shape) or one of models/conv3d.CONV_IMPLS: 'xla',
+                                        # 'slices', 'stack2d', 'im2col', 'taps', 'winograd', 'winograd4' (the same
+                                        # function up to float rounding; tests/test_conv3d.py)
   m.lift_remat = True                   # jax.checkpoint on the per-view lifting body
   m.use_opacity = True                  # G-MLP opacity weighting of the volume (off in the baseline)
 

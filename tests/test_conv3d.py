@@ -92,7 +92,8 @@ def test_every_impl_matches_numpy_values_and_grads(shape, cout, k, stride, paddi
 def test_auto_resolves_to_a_known_impl_per_backend():
   auto = conv3d_lib.auto_conv_impl
   assert auto('cpu', 3, 1, jnp.float32, (1, 40, 40, 16)) == 'winograd4'
-  assert auto('cpu', 3, 1, jnp.float32, (1, 20, 20, 8)) == auto('cpu', 3, 1, jnp.bfloat16, (1, 40, 40, 16)) == 'winograd'
+  assert auto('cpu', 3, 1, jnp.float32, (1, 20, 20, 8)) == 'winograd'
+  assert auto('cpu', 3, 1, jnp.bfloat16, (1, 40, 40, 16)) == 'winograd'
   assert auto('cpu', 3, 1, jnp.float32, (1, 10, 10, 4)) == 'im2col'
   assert auto('cpu', 3, 2) == 'im2col' and auto('cpu', 1, 2) == 'taps'
   assert conv3d_lib.auto_conv_impl('gpu') == conv3d_lib.auto_conv_impl('tpu') == 'xla'

@@ -73,7 +73,8 @@ def main(argv):
       true = np.asarray(out['nerf']['target_depth'])[valid]
       true_depths.append(true[true > 0])
   alpha = np.concatenate(alphas)
-  record = {'ckpt': 'init' if _INIT.value else state_dir, 'step': restored['step'], 'scenes': _SCENES.value, 'quantiles': QUANTILES,
+  record = {'ckpt': 'init' if _INIT.value else state_dir, 'step': restored['step'], 'scenes': _SCENES.value,
+            'quantiles': QUANTILES,
             'alpha_mean': round(float(alpha.mean()), 3), 'alpha': _quantiles(alpha),
             'alpha_above_0.95': round(float(np.mean(alpha > 0.95)), 3)}
   if depths:
