@@ -12,6 +12,7 @@ cpu / cores is what the wall time would approach on a quiet one.
 
 from collections.abc import Callable, Sequence
 import json
+import math
 import os
 import platform
 import resource
@@ -174,6 +175,19 @@ def time_calls(call: Callable[[], Any], repeats: int = 5, warmup: int = 1) -> di
           'process_peak_rss_bytes': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024}
 
 
+def io_bytes(fn: Callable, args: Sequence[Any]) -> int:
+  """Bytes of the arguments and of the outputs themselves (what any implementation must hold)."""
+  def nbytes(x):
+    try:
+      return math.prod(x.shape) * np.dtype(x.dtype).itemsize
+    except (AttributeError, TypeError):   # not an array, or a PRNG key array: negligible here
+      return 0
+
+  def size(leaves):
+    return sum(nbytes(x) for x in leaves)
+  return int(size(jax.tree.leaves(args)) + size(jax.tree.leaves(jax.eval_shape(fn, *args))))
+
+
 def measure(fn: Callable, args: Sequence[Any], repeats: int = 5, warmup: int = 1,
             donate_argnums: tuple[int, ...] = (), thread: Callable | None = None) -> dict[str, Any]:
   """Compiles `fn` for `args`, then times it (see `time_calls`); returns one record's measurement fields.
@@ -189,7 +203,8 @@ def measure(fn: Callable, args: Sequence[Any], repeats: int = 5, warmup: int = 1
     if thread is not None:
       args[0] = thread(out)
 
-  record = {'compile_s': round(compile_s, 3), 'memory_analysis': memory, 'xla_flops': flops}
+  record = {'compile_s': round(compile_s, 3), 'memory_analysis': memory, 'xla_flops': flops,
+            'io_bytes': io_bytes(fn, args)}
   record.update(time_calls(call, repeats, warmup))
   if flops:
     record['gflops_per_s'] = round(flops / record['median_s'] / 1e9, 1)

@@ -73,7 +73,7 @@ def _sizes(config):
 
 
 def _random(rng, shape, scale=1.0):
-  return jnp.asarray(rng.standard_normal(shape).astype(np.float32) * scale)
+  return jnp.asarray(rng.standard_normal(shape, np.float32) * np.float32(scale))   # float32: no float64 temporary
 
 
 def _scene(config, seed=0):

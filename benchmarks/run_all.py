@@ -2,6 +2,7 @@
 
   .venv/bin/python benchmarks/run_all.py            # everything at the real sizes (~45 min on 2 cores)
   .venv/bin/python benchmarks/run_all.py --quick    # a smoke run: synthetic sizes, 1 timed run each (minutes)
+  .venv/bin/python benchmarks/run_all.py --only=lifting,nerf   # rerun some components, keep the other records
 
 Each component runs in a fresh subprocess (benchmarks/components.py), so its peak RSS is its own. The figures of the
 PyTorch original (2 CPU threads, float32, median of 5) are fixed numbers from the performance issue; the ratio
@@ -112,6 +113,13 @@ def table(records: list[dict]) -> str:
   return '\n'.join(lines)
 
 
+def _beyond_io(record) -> int | None:
+  """Peak RSS less the bytes of the inputs and outputs themselves (the runtime's own ~0.4 GiB included)."""
+  if record.get('peak_rss_bytes') is None or record.get('io_bytes') is None:
+    return None
+  return record['peak_rss_bytes'] - record['io_bytes']
+
+
 def scaling_table(records: list[dict]) -> str:
   lines = ['| component | mode | ' + ' | '.join(f'V={v}' for v in (20, 40, 100, 200)) + ' | V=100 / V=20 |',
            '|' + '---|' * 7]
@@ -125,11 +133,15 @@ def scaling_table(records: list[dict]) -> str:
       for v in (20, 40, 100, 200):
         r = by_views.get(v)
         cells.append('' if r is None else
-                     f'{r["median_s"]:.2f} s, RSS {_gib(r.get("peak_rss_bytes"))}, temp {_gib(_temp(r))} GiB')
+                     f'{r["median_s"]:.2f} s, RSS {_gib(r.get("peak_rss_bytes"))}, in/out {_gib(r.get("io_bytes"))}'
+                     f', temp {_gib(_temp(r))} GiB')
       ratio = ''
       if 20 in by_views and 100 in by_views and by_views[20].get('peak_rss_bytes'):
         ratio = (f'RSS {by_views[100]["peak_rss_bytes"] / by_views[20]["peak_rss_bytes"]:.2f}x, temp '
                  f'{(_temp(by_views[100]) or 0) / max(_temp(by_views[20]) or 1, 1):.2f}x')
+        beyond = [_beyond_io(by_views[v]) for v in (20, 100)]
+        if None not in beyond:
+          ratio += f', RSS - in/out {beyond[1] / beyond[0]:.2f}x'
       lines.append(f'| {component} | {mode} | ' + ' | '.join(cells) + f' | {ratio} |')
   return '\n'.join(lines)
 
@@ -164,6 +176,9 @@ def main():
   parser.add_argument('--quick', action='store_true', help='synthetic sizes, 1 timed run, no warm-up')
   parser.add_argument('--out', default=os.path.join(HERE, 'RESULTS.md'))
   parser.add_argument('--jsonl', default=os.path.join(HERE, 'results.jsonl'))
+  parser.add_argument('--only', default='',
+                      help='comma-separated components to rerun; their old records in --jsonl are replaced and '
+                      'the others kept')
   parser.add_argument('--report_only', action='store_true',
                       help='rewrite RESULTS.md from the records already in --jsonl, running nothing')
   args = parser.parse_args()
@@ -171,6 +186,27 @@ def main():
   if args.report_only:
     with open(args.jsonl) as f:
       records = [json.loads(line) for line in f if line.strip()]
+    minutes = None
+  elif args.only:
+    only = set(args.only.split(','))
+    unknown = only - {spec['component'] for spec in plan(args.quick)}
+    if unknown:
+      parser.error(f'--only: unknown components {sorted(unknown)}')
+    with open(args.jsonl) as f:
+      kept = [line for line in f if line.strip() and json.loads(line).get('component') not in only]
+    fresh = args.jsonl + '.only.tmp'
+    if os.path.exists(fresh):
+      os.remove(fresh)
+    for spec in plan(args.quick):
+      if spec['component'] in only:
+        run_one(spec, repeats, warmup, fresh)
+    with open(fresh) as f:
+      new_lines = f.readlines()
+    os.remove(fresh)
+    with open(args.jsonl + '.tmp', 'w') as f:
+      f.writelines(kept + new_lines)
+    os.replace(args.jsonl + '.tmp', args.jsonl)
+    records = [json.loads(line) for line in kept + new_lines]
     minutes = None
   else:
     if os.path.exists(args.jsonl):
@@ -193,7 +229,9 @@ def main():
   text = [
       '# Benchmark results', '',
       f'Written by `python benchmarks/run_all.py{" --quick" if args.quick else ""}`'
-      + (f' in {minutes:.0f} min' if minutes is not None else '') + f' on {time.strftime("%Y-%m-%d")}. '
+      + (f' in {minutes:.0f} min' if minutes is not None else '')
+      + (f' (then `--only={args.only}` reran those components)' if args.only else '')
+      + f' on {time.strftime("%Y-%m-%d")}. '
       f'Machine: `{json.dumps(machine)}`.',
       f'1-minute load average before the runs: {min(loads):.2f}-{max(loads):.2f}.' if loads else '',
       '', f'Median of {repeats} timed runs after {warmup} warm-up; compile time apart. Peak RSS is the process\'s '
@@ -203,7 +241,10 @@ def main():
       '## The whole training step against its components (configs/scannet.py, float32)', '',
       step_summary(records), '',
       '## Memory in the number of source views (configs/scannet.py sizes)', '',
-      'The original\'s lifting peaks at 2.0 / 3.5 / 8.3 GB at 20 / 40 / 100 views.', '', scaling_table(records), '',
+      'The original\'s lifting peaks at 2.0 / 3.5 / 8.3 GB at 20 / 40 / 100 views. "in/out" is the size of the '
+      'inputs and outputs themselves (the V views\' feature maps, and their gradient in fwd_bwd), which grow with V in '
+      'any implementation; "RSS - in/out" is what the computation holds beyond them (the runtime\'s ~0.4 GiB '
+      'included).', '', scaling_table(records), '',
       f'Raw records: `{os.path.relpath(args.jsonl, REPO)}`.', '']
   tmp = args.out + '.tmp'
   with open(tmp, 'w') as f:

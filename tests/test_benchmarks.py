@@ -11,6 +11,7 @@ import pytest
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, 'benchmarks'))
 
+import common  # noqa: E402
 import run_all  # noqa: E402
 
 
@@ -30,10 +31,10 @@ def test_components_lifting_record(tmp_path):
     assert r['views'] == 4 and r['machine']['backend'] == 'cpu'
 
 
-def _record(component, views, mode, median, temp=1 << 30, rss=2 << 30, dtype='float32'):
+def _record(component, views, mode, median, temp=1 << 30, rss=2 << 30, dtype='float32', io=None):
   return dict(component=component, config=run_all.SCANNET, dtype=dtype, views=views, mode=mode, median_s=median,
               min_s=median * 0.9, max_s=median * 1.1, compile_s=3.0, peak_rss_bytes=rss,
-              memory_analysis={'temp_bytes': temp})
+              memory_analysis={'temp_bytes': temp}, io_bytes=io)
 
 
 def test_report_ratios_and_scaling():
@@ -46,6 +47,15 @@ def test_report_ratios_and_scaling():
   assert '| bfloat16 |' in rows[3] and 'x |' not in rows[3].split('|')[8]   # no ratio for another dtype
   scaling = run_all.scaling_table(records)
   assert 'RSS 1.50x, temp 0.75x' in scaling        # V=100 over V=20
+  records[0]['io_bytes'], records[1]['io_bytes'] = 1 << 30, 2 << 30
+  assert 'RSS - in/out 1.00x' in run_all.scaling_table(records)   # (3 - 2) / (2 - 1) GiB
+
+
+def test_io_bytes_counts_arguments_and_outputs():
+  import jax.numpy as jnp  # pylint: disable=import-outside-toplevel
+  x, y = jnp.zeros((4, 5), jnp.float32), jnp.zeros((3,), jnp.int8)
+  # arguments 80 + 3 bytes; outputs: a [4, 5, 2] bfloat16 (80 bytes) and a float32 scalar (4 bytes)
+  assert common.io_bytes(lambda a, b: (jnp.stack([a, a], -1).astype(jnp.bfloat16), jnp.sum(b) * 1.0), (x, y)) == 167
 
 
 @pytest.mark.parametrize('quick', [True, False])
