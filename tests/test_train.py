@@ -25,8 +25,8 @@ def tiny_config(base, overrides=None):
 def setup(tmp_path_factory):
   # The synthetic configs train the backbone from scratch; these tests run the original's freezing (stage 1 and
   # every BatchNorm frozen, as in configs/scannet.py).
-  config = tiny_config(tmp_path_factory.mktemp('train'),
-                       {'model.backbone.frozen_stages': 1, 'model.backbone.norm_eval': True})
+  base = tmp_path_factory.mktemp('train')
+  config = tiny_config(base, {'model.backbone.frozen_stages': 1, 'model.backbone.norm_eval': True})
   builders.ensure_prepared(config.data, progress=False)
   mesh = sharding.make_mesh()
   assert mesh.size == 2, 'tests/conftest.py gives 2 CPU devices'
@@ -37,7 +37,8 @@ def setup(tmp_path_factory):
   step = train_lib.make_train_step(config, model, tx, mesh, donate=False)
   loader = pipeline.make_loader(config, 'train', train=True, batch_size=2, process_index=0, process_count=1)
   batch = next(loader)
-  return dict(config=config, mesh=mesh, model=model, tx=tx, state=state, step=step, batch=batch)
+  return dict(config=config, mesh=mesh, model=model, tx=tx, state=state, step=step, batch=batch,
+              plain_config=tiny_config(base))
 
 
 def test_lr_schedule_steps_at_epochs_8_and_11():
@@ -95,8 +96,14 @@ def test_sharded_step_equals_the_scenes_one_after_the_other(setup):
   scenes are built with the same boxes, origin and cameras (the same positives) but different pixels. The step
   is run with plain SGD (lr 1) so that the update IS the averaged gradient: Adam's first step (~lr * sign(g))
   would hide gradient errors and amplify rounding.
+
+  It runs the synthetic config's own BatchNorm (batch statistics, nothing frozen): with the original's frozen
+  statistics at initialisation (mean 0, variance 1) nothing normalises the random network's activations, and the
+  float32 rounding of two differently compiled programs (Winograd convolutions on CPU) flips enough ReLUs to move
+  deep backbone gradients by ~2%, which would hide nothing but blur the check.
   """
-  config, state, model, mesh = setup['config'], setup['state'], setup['model'], setup['mesh']
+  config, mesh = setup['plain_config'], setup['mesh']
+  model = train_lib.create_model(config)
   host = {k: v.copy() for k, v in setup['batch'].items()}
   for key in ('intrinsics', 'world2cam', 'target_intrinsics', 'target_world2cam', 'target_depth', 'origin',
               'boxes', 'labels', 'box_mask'):
@@ -104,7 +111,7 @@ def test_sharded_step_equals_the_scenes_one_after_the_other(setup):
   host['images'][1] = 255 - host['images'][0]
   host['target_images'][1] = host['target_images'][0][..., ::-1]
   sgd = optax.sgd(1.0)
-  sgd_state = state.replace(opt_state=jax.device_put(sgd.init(state.params), sharding.replicated(mesh)))
+  sgd_state = state = train_lib.init_state(config, model, sgd, mesh)
   step = train_lib.make_train_step(config, model, sgd, mesh, donate=False)
   new, metrics = step(sgd_state, sharding.device_batch(host, mesh))
 
