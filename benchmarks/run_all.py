@@ -208,9 +208,12 @@ def main():
     os.replace(args.jsonl + '.tmp', args.jsonl)
     records = [json.loads(line) for line in kept + new_lines]
     minutes = None
+    with open(args.jsonl + '.only', 'a') as f:   # the report says which components were rerun
+      f.write(args.only + '\n')
   else:
-    if os.path.exists(args.jsonl):
-      os.remove(args.jsonl)
+    for path in (args.jsonl, args.jsonl + '.only'):
+      if os.path.exists(path):
+        os.remove(path)
     start = time.time()
     records = []
     for spec in plan(args.quick):
@@ -221,6 +224,10 @@ def main():
   if minutes is None and os.path.exists(args.jsonl + '.minutes'):
     with open(args.jsonl + '.minutes') as f:
       minutes = float(f.read())
+  reruns = []
+  if os.path.exists(args.jsonl + '.only'):
+    with open(args.jsonl + '.only') as f:
+      reruns = [line.strip() for line in f if line.strip()]
   timed = [r for r in records if 'repeats' in r]
   if timed:
     repeats, warmup = timed[0]['repeats'], timed[0]['warmup']
@@ -230,7 +237,7 @@ def main():
       '# Benchmark results', '',
       f'Written by `python benchmarks/run_all.py{" --quick" if args.quick else ""}`'
       + (f' in {minutes:.0f} min' if minutes is not None else '')
-      + (f' (then `--only={args.only}` reran those components)' if args.only else '')
+      + ''.join(f', then `--only={only}`' for only in reruns)
       + f' on {time.strftime("%Y-%m-%d")}. '
       f'Machine: `{json.dumps(machine)}`.',
       f'1-minute load average before the runs: {min(loads):.2f}-{max(loads):.2f}.' if loads else '',
