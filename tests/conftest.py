@@ -7,6 +7,13 @@ _flag = '--xla_force_host_platform_device_count=2'
 if _flag not in os.environ.get('XLA_FLAGS', ''):
   os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + ' ' + _flag).strip()
 
+# A persistent XLA compilation cache (in .pytest_cache; `make clean` removes it): the pytest workers and every
+# train.py / eval.py they start compile the same tiny programs again and again. The cache key is the program, the
+# compile options and the jax version, so a changed program never reuses a stale executable; a clean checkout
+# starts cold. Set JAX_COMPILATION_CACHE_DIR to use another folder.
+os.environ.setdefault('JAX_COMPILATION_CACHE_DIR', os.path.join(os.path.dirname(os.path.dirname(
+    os.path.abspath(__file__))), '.pytest_cache', 'jax_compilation_cache'))
+
 import pathlib  # noqa: E402
 
 import pytest  # noqa: E402
