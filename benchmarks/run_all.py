@@ -1,12 +1,15 @@
 """Runs every benchmark, each in its own process, and writes benchmarks/RESULTS.md (plus the raw JSON lines).
 
-  .venv/bin/python benchmarks/run_all.py            # everything at the real sizes (~45 min on 2 cores)
+  .venv/bin/python benchmarks/run_all.py            # everything at the real sizes (~16 min on 2 cores)
   .venv/bin/python benchmarks/run_all.py --quick    # a smoke run: synthetic sizes, 1 timed run each (minutes)
   .venv/bin/python benchmarks/run_all.py --only=lifting,nerf   # rerun some components, keep the other records
+  .venv/bin/python benchmarks/run_all.py --report_only          # rewrite RESULTS.md from the records
 
 Each component runs in a fresh subprocess (benchmarks/components.py), so its peak RSS is its own. The figures of the
 PyTorch original (2 CPU threads, float32, median of 5) are fixed numbers from the performance issue; the ratio
-column is original / ours (above 1: we are faster). The JSON lines go to benchmarks/results.jsonl (or --jsonl).
+column is original / ours (above 1: we are faster). The JSON lines go to benchmarks/results.jsonl (or --jsonl);
+each record carries the invocation that made it and its subprocess's wall time, from which the report's header
+says how and when every figure was measured.
 """
 
 import argparse
@@ -58,7 +61,8 @@ def plan(quick: bool) -> list[dict]:
   return runs
 
 
-def run_one(spec: dict, repeats: int, warmup: int, jsonl: str) -> list[dict]:
+def run_one(spec: dict, repeats: int, warmup: int, jsonl: str, invocation: dict) -> list[dict]:
+  """Runs one spec in a fresh process; appends its records, stamped with `invocation` and the wall time."""
   cmd = [sys.executable, os.path.join(HERE, 'components.py'), f'--component={spec["component"]}',
          f'--config={spec["config"]}', f'--repeats={repeats}', f'--warmup={warmup}']
   if spec.get('views'):
@@ -74,11 +78,37 @@ def run_one(spec: dict, repeats: int, warmup: int, jsonl: str) -> list[dict]:
       records.append(json.loads(line))
   if proc.returncode != 0:
     records.append(dict(spec, mode='error', error=proc.stderr[-2000:], returncode=proc.returncode))
+  wall_s = round(time.perf_counter() - start, 1)
+  for record in records:
+    record.update(invocation=invocation, run_wall_s=wall_s)
   with open(jsonl, 'a') as f:
     for record in records:
       f.write(json.dumps(record) + '\n')
-  print(f'  done in {time.perf_counter() - start:.0f} s: {len(records)} records', flush=True)
+  print(f'  done in {wall_s:.0f} s: {len(records)} records', flush=True)
   return records
+
+
+def load(jsonl: str) -> list[dict]:
+  with open(jsonl) as f:
+    return [json.loads(line) for line in f if line.strip()]
+
+
+def provenance(records: list[dict]) -> str:
+  """'`run_all.py` on DATE (N min), then `run_all.py --only=...` on DATE (N min)': from the records' stamps."""
+  invocations = {}   # started -> [args, seconds], in the order the records hold them
+  seen_runs = set()
+  for r in records:
+    inv = r.get('invocation')
+    if not inv:
+      continue
+    entry = invocations.setdefault(inv['started'], [inv['args'], 0.0])
+    run = (inv['started'], r.get('component'), r.get('config'), r.get('views'), r.get('dtype'))
+    if run not in seen_runs:   # a subprocess's wall time is on each of its records
+      seen_runs.add(run)
+      entry[1] += r.get('run_wall_s') or 0.0
+  parts = [f'`python benchmarks/run_all.py{" " + args if args else ""}` on {started} ({seconds / 60:.0f} min)'
+           for started, (args, seconds) in invocations.items()]
+  return ', then '.join(parts) if parts else '`python benchmarks/run_all.py`'
 
 
 def _gib(value) -> str:
@@ -171,6 +201,15 @@ def step_summary(records: list[dict]) -> str:
   return ' '.join(lines) or 'not measured'
 
 
+def original_memory() -> str:
+  """'2.0 / 3.5 / 8.3 GB at 20 / 40 / 100 views in lifting fwd, ...' from ORIGINAL_MEMORY_GB."""
+  groups = {}
+  for (component, views, mode), gb in ORIGINAL_MEMORY_GB.items():
+    groups.setdefault((component, mode), []).append((views, gb))
+  return ', '.join(f'{" / ".join(str(gb) for _, gb in items)} GB at {" / ".join(str(v) for v, _ in items)} views '
+                   f'in {component} {mode}' for (component, mode), items in groups.items())
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('--quick', action='store_true', help='synthetic sizes, 1 timed run, no warm-up')
@@ -183,51 +222,27 @@ def main():
                       help='rewrite RESULTS.md from the records already in --jsonl, running nothing')
   args = parser.parse_args()
   repeats, warmup = (1, 0) if args.quick else (5, 1)
+  invocation = {'args': ' '.join(sys.argv[1:]), 'started': time.strftime('%Y-%m-%d %H:%M')}
   if args.report_only:
-    with open(args.jsonl) as f:
-      records = [json.loads(line) for line in f if line.strip()]
-    minutes = None
-  elif args.only:
-    only = set(args.only.split(','))
-    unknown = only - {spec['component'] for spec in plan(args.quick)}
-    if unknown:
-      parser.error(f'--only: unknown components {sorted(unknown)}')
-    with open(args.jsonl) as f:
-      kept = [line for line in f if line.strip() and json.loads(line).get('component') not in only]
-    fresh = args.jsonl + '.only.tmp'
-    if os.path.exists(fresh):
-      os.remove(fresh)
-    for spec in plan(args.quick):
-      if spec['component'] in only:
-        run_one(spec, repeats, warmup, fresh)
-    with open(fresh) as f:
-      new_lines = f.readlines()
-    os.remove(fresh)
-    with open(args.jsonl + '.tmp', 'w') as f:
-      f.writelines(kept + new_lines)
-    os.replace(args.jsonl + '.tmp', args.jsonl)
-    records = [json.loads(line) for line in kept + new_lines]
-    minutes = None
-    with open(args.jsonl + '.only', 'a') as f:   # the report says which components were rerun
-      f.write(args.only + '\n')
+    records = load(args.jsonl)
   else:
-    for path in (args.jsonl, args.jsonl + '.only'):
-      if os.path.exists(path):
-        os.remove(path)
-    start = time.time()
-    records = []
-    for spec in plan(args.quick):
-      records += run_one(spec, repeats, warmup, args.jsonl)
-    minutes = (time.time() - start) / 60
-    with open(args.jsonl + '.minutes', 'w') as f:
-      f.write(f'{minutes:.1f}\n')
-  if minutes is None and os.path.exists(args.jsonl + '.minutes'):
-    with open(args.jsonl + '.minutes') as f:
-      minutes = float(f.read())
-  reruns = []
-  if os.path.exists(args.jsonl + '.only'):
-    with open(args.jsonl + '.only') as f:
-      reruns = [line.strip() for line in f if line.strip()]
+    specs = plan(args.quick)
+    if args.only:
+      only = set(args.only.split(','))
+      unknown = only - {spec['component'] for spec in specs}
+      if unknown:
+        parser.error(f'--only: unknown components {sorted(unknown)}')
+      specs = [spec for spec in specs if spec['component'] in only]
+      records = [r for r in load(args.jsonl) if r.get('component') not in only]
+    else:
+      records = []
+    # The new records go to a temporary file beside the kept ones; an interrupted run leaves --jsonl as it was.
+    tmp = args.jsonl + '.tmp'
+    with open(tmp, 'w') as f:
+      f.writelines(json.dumps(r) + '\n' for r in records)
+    for spec in specs:
+      records += run_one(spec, repeats, warmup, tmp, invocation)
+    os.replace(tmp, args.jsonl)
   timed = [r for r in records if 'repeats' in r]
   if timed:
     repeats, warmup = timed[0]['repeats'], timed[0]['warmup']
@@ -235,11 +250,7 @@ def main():
   loads = [r.get('load1_before') for r in records if r.get('load1_before') is not None]
   text = [
       '# Benchmark results', '',
-      f'Written by `python benchmarks/run_all.py{" --quick" if args.quick else ""}`'
-      + (f' in {minutes:.0f} min' if minutes is not None else '')
-      + ''.join(f', then `--only={only}`' for only in reruns)
-      + f' on {time.strftime("%Y-%m-%d")}. '
-      f'Machine: `{json.dumps(machine)}`.',
+      f'Measured by {provenance(records)}. Machine: `{json.dumps(machine)}`.',
       f'1-minute load average before the runs: {min(loads):.2f}-{max(loads):.2f}.' if loads else '',
       '', f'Median of {repeats} timed runs after {warmup} warm-up; compile time apart. Peak RSS is the process\'s '
       'high-water mark during the timed runs (inputs included). "XLA temp" is the compiled `memory_analysis()` '
@@ -248,7 +259,7 @@ def main():
       '## The whole training step against its components (configs/scannet.py, float32)', '',
       step_summary(records), '',
       '## Memory in the number of source views (configs/scannet.py sizes)', '',
-      'The original\'s lifting peaks at 2.0 / 3.5 / 8.3 GB at 20 / 40 / 100 views. "in/out" is the size of the '
+      f'The original peaks at {original_memory()}. "in/out" is the size of the '
       'inputs and outputs themselves (the V views\' feature maps, and their gradient in fwd_bwd), which grow with V in '
       'any implementation; "RSS - in/out" is what the computation holds beyond them (the runtime\'s ~0.4 GiB '
       'included).', '', scaling_table(records), '',
@@ -257,7 +268,7 @@ def main():
   with open(tmp, 'w') as f:
     f.write('\n'.join(text))
   os.replace(tmp, args.out)
-  print(f'wrote {args.out}' + (f' ({minutes:.1f} min)' if minutes is not None else ''))
+  print(f'wrote {args.out}: {provenance(records)}')
 
 
 if __name__ == '__main__':

@@ -58,6 +58,41 @@ def test_io_bytes_counts_arguments_and_outputs():
   assert common.io_bytes(lambda a, b: (jnp.stack([a, a], -1).astype(jnp.bfloat16), jnp.sum(b) * 1.0), (x, y)) == 167
 
 
+def test_provenance_from_the_records_stamps():
+  full = {'args': '', 'started': '2026-12-15 12:51'}
+  rerun = {'args': '--only=lifting', 'started': '2026-12-15 13:20'}
+  records = [dict(_record('backbone', 40, mode, 1.0), invocation=full, run_wall_s=120.0) for mode in ('fwd', 'fwd_bwd')]
+  records += [dict(_record('lifting', v, 'fwd', 0.1), invocation=rerun, run_wall_s=90.0) for v in (20, 40)]
+  # The backbone's two records come from one 120 s subprocess; the two lifting runs took 90 s each.
+  assert run_all.provenance(records) == ('`python benchmarks/run_all.py` on 2026-12-15 12:51 (2 min), then '
+                                         '`python benchmarks/run_all.py --only=lifting` on 2026-12-15 13:20 (3 min)')
+
+
+def test_only_reruns_the_named_components_and_keeps_the_others(tmp_path, monkeypatch):
+  jsonl, out = tmp_path / 'r.jsonl', tmp_path / 'R.md'
+  old = [dict(_record('backbone', 40, 'fwd', 1.0), invocation={'args': '', 'started': 'then'}, run_wall_s=1.0),
+         dict(_record('lifting', 20, 'fwd', 9.0), invocation={'args': '', 'started': 'then'}, run_wall_s=1.0)]
+  jsonl.write_text(''.join(json.dumps(r) + '\n' for r in old))
+  ran = []
+
+  def fake_run_one(spec, repeats, warmup, path, invocation):
+    ran.append(spec['component'])
+    record = dict(_record(spec['component'], spec['views'], 'fwd', 0.5), invocation=invocation, run_wall_s=2.0)
+    with open(path, 'a') as f:
+      f.write(json.dumps(record) + '\n')
+    return [record]
+
+  monkeypatch.setattr(run_all, 'run_one', fake_run_one)
+  monkeypatch.setattr(sys, 'argv', ['run_all.py', '--only=lifting', f'--jsonl={jsonl}', f'--out={out}'])
+  run_all.main()
+  records = [json.loads(line) for line in jsonl.read_text().splitlines()]
+  assert ran == ['lifting'] * 4                            # V = 20, 40, 100, 200
+  assert [r['component'] for r in records] == ['backbone'] + ['lifting'] * 4
+  assert records[0]['median_s'] == 1.0 and all(r['median_s'] == 0.5 for r in records[1:])
+  assert not (tmp_path / 'r.jsonl.tmp').exists()
+  assert '--only=lifting' in out.read_text()
+
+
 @pytest.mark.parametrize('quick', [True, False])
 def test_plan_covers_the_issue_sizes(quick):
   specs = run_all.plan(quick)

@@ -111,9 +111,9 @@ def test_sharded_step_equals_the_scenes_one_after_the_other(setup):
   host['images'][1] = 255 - host['images'][0]
   host['target_images'][1] = host['target_images'][0][..., ::-1]
   sgd = optax.sgd(1.0)
-  sgd_state = state = train_lib.init_state(config, model, sgd, mesh)
+  state = train_lib.init_state(config, model, sgd, mesh)
   step = train_lib.make_train_step(config, model, sgd, mesh, donate=False)
-  new, metrics = step(sgd_state, sharding.device_batch(host, mesh))
+  new, metrics = step(state, sharding.device_batch(host, mesh))
 
   arrays = {k: jnp.asarray(v) for k, v in host.items() if k != 'scene_id'}
   loss_and_grads = jax.jit(lambda p, b, k: train_lib.loss_and_grads(config, model, p, state.batch_stats, b, k))
