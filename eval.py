@@ -77,7 +77,10 @@ def main(argv):
   step = restored.pop('step')
   logging.info('Evaluating %s (step %d)', state_dir, step)
   model = train_lib.create_model(config)
-  nvs = _NVS.value or config.eval.nvs
+  if _NVS.value and not config.nerf.enabled:
+    raise app.UsageError(f'--nvs: the run in {workdir} has no NeRF branch (config.nerf.enabled=False), so it '
+                         'renders no views.')
+  nvs = _NVS.value or (config.eval.nvs and config.nerf.enabled)
   if _SCENE.value:
     folder = os.path.abspath(os.path.expanduser(_SCENE.value))
     out_dir = _OUT.value or os.path.join(workdir, f'capture_{os.path.basename(folder)}_{step}')

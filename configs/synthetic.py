@@ -60,6 +60,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   n.color_width = 32
   n.n_rays = 512
   n.n_samples = 32
+  # The NeRF branch that learns the rooms (README, "What the NeRF branch learns"; `:nerf_original` restores the
+  # original's choices): a density that starts transparent and is integrated over the sample spacing, the
+  # colour as a learnt correction on top of the sources' mean colour, and the detection loss kept off the G-MLP.
+  n.density_activation = 'softplus'
+  n.density_bias = -1.0
+  n.alpha_spacing = True
+  n.color_mode = 'residual'
+  n.opacity_grad_scale = 0.0
 
   h.n_classes = len(SYNTHETIC_CLASSES)
   h.nms_pre = 500
@@ -71,6 +79,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   t.log_every = 20
   t.checkpoint_every = 200
   t.eval_every_epochs = 4
+  c.eval.nvs = True                     # every evaluation also renders the held-out views (PSNR, SSIM, depth)
+  c.eval.nvs_novel_views = 4            # the 'nearest' protocol on 40-frame rooms: 4 novel views x 20 sources
+  c.eval.nvs_nearest_sources = 20
 
   for variant in filter(None, (arg or '').split(',')):
     variant = variant.strip()

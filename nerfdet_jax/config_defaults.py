@@ -73,6 +73,8 @@ def base_config() -> ml_collections.ConfigDict:
                                         # function up to float rounding; tests/test_conv3d.py)
   m.lift_remat = True                   # jax.checkpoint on the per-view lifting body
   m.use_opacity = True                  # G-MLP opacity weighting of the volume (off in the baseline)
+  m.detector = True                     # False (variant nerf_only): no 3D neck, head or detection loss; the G-MLP
+                                        # and the 2D network learn from the rendering loss alone
 
   # ------------------------------------------------------------------ NeRF branch / shared G-MLP
   c.nerf = n = ml_collections.ConfigDict()
@@ -94,6 +96,20 @@ def base_config() -> ml_collections.ConfigDict:
   n.photometric_weight = 1.0
   n.depth_weight = 1.0
   n.render_chunk = 2048                 # rays per chunk when rendering whole images at evaluation
+  # The density field. The original: sigma = ReLU(head), alpha = 1 - exp(-sigma) per sample (no spacing), the
+  # G-MLP fed exp(-var) of colours in [0, 1] (a variance of a few thousandths: the input is ~1 everywhere).
+  n.density_activation = 'relu'         # 'relu' (the original) or 'softplus'
+  n.density_bias = 0.0                  # added to the sigma head's output before the activation (original: 0)
+  n.color_mode = 'mlp'                  # 'mlp' (the original's C-MLP), 'residual' (C-MLP logit on top of the
+                                        # sources' mean colour) or 'mean' (the sources' mean colour): GeometryMLP
+  n.variance_scale = 1.0                # k in the G-MLP input exp(-k var) (original: 1)
+  n.alpha_spacing = False               # alpha = 1 - exp(-sigma delta), delta the samples' spacing in metres on
+                                        # rays and the mean voxel edge at voxels (original: False, delta = 1)
+  n.n_importance = 0                    # coarse-to-fine: samples per ray placed by the coarse weights, rendered
+                                        # with the coarse ones by the same field (original: 0, no fine pass)
+  n.coarse_weight = 1.0                 # weight of the coarse rendering's photometric loss (with n_importance)
+  n.opacity_grad_scale = 1.0            # scale of the detection loss's gradient into the opacity (and through it
+                                        # the G-MLP); 0 = stop-gradient (original: 1)
 
   # ------------------------------------------------------------------ detection head
   c.head = h = ml_collections.ConfigDict()
@@ -145,6 +161,11 @@ def base_config() -> ml_collections.ConfigDict:
   e.max_scenes = -1
   e.nvs = False
   e.nvs_views = 1                       # held-out target views rendered per scene with --nvs
+  e.nvs_protocol = 'heldout'            # --nvs renders: 'heldout' (the evaluation draw's held-out target view
+                                        # from its sources) or 'nearest' (the paper's / IBRNet's protocol: per scene
+                                        # nvs_novel_views views, each from its nvs_nearest_sources nearest frames)
+  e.nvs_novel_views = 10                # the paper: 10 novel views per ScanNet scene
+  e.nvs_nearest_sources = 50            # the paper: 50 source views
   e.visualize = 0                       # scenes drawn with --visualize
   e.center_grid = 'none'                # 'none' | 'cameras' | 'depth': place the grid on a custom capture
   e.visualize_views = 3                 # source views (evenly spread) drawn with boxes per pictured scene
@@ -162,6 +183,20 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     # ImVoxelNet-style: no NeRF branch and no opacity weighting (the G-MLP is then unused).
     c.nerf.enabled = False
     c.model.use_opacity = False
+  elif variant == 'nerf_only':
+    # The opacity is still computed (for the logs' alpha statistics); nothing downstream uses it.
+    c.model.detector = False
+  elif variant == 'nerf_learns':
+    # The NeRF branch of the synthetic default on any dataset (README, "What the NeRF branch learns").
+    n = c.nerf
+    n.density_activation, n.density_bias, n.alpha_spacing = 'softplus', -1.0, True
+    n.color_mode, n.opacity_grad_scale = 'residual', 0.0
+  elif variant == 'nerf_original':
+    # The original's NeRF branch: ReLU density per sample, no spacing, C-MLP colour, detection gradient into
+    # the G-MLP.
+    n = c.nerf
+    n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
+    n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
   elif variant == 'bf16':
     c.model.dtype = 'bfloat16'
   else:
@@ -169,4 +204,4 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
   return True
 
 
-COMMON_VARIANTS = ('depth', 'baseline', 'bf16')
+COMMON_VARIANTS = ('depth', 'baseline', 'nerf_only', 'nerf_learns', 'nerf_original', 'bf16')

@@ -25,6 +25,9 @@ from nerfdet_jax import visualize as vis
 from nerfdet_jax.data import pipeline
 
 
+NVS_PROTOCOLS = ('heldout', 'nearest')
+
+
 def detect_scene(outputs: dict, origin: jax.Array, config: ml_collections.ConfigDict) -> dict:
   """Decoded, NMS-ed detections of ONE scene from its head outputs (leading scene axis already indexed)."""
   h = config.head
@@ -95,15 +98,26 @@ def evaluate(config: ml_collections.ConfigDict, model, variables: dict, mesh, *,
   logged as the image 'val/boxes' at that step.
   """
   split = split or config.data.val_split
-  predict = make_predict_fn(config, model, mesh)
+  if config.eval.nvs_protocol not in NVS_PROTOCOLS:
+    raise ValueError(f'config.eval.nvs_protocol must be one of {NVS_PROTOCOLS}, got {config.eval.nvs_protocol!r}.')
+  detector = bool(config.model.detector)
+  nvs = nvs or not detector             # a NeRF-only model is evaluated by its novel views alone
+  if nvs and not config.nerf.enabled:
+    if not detector:
+      raise ValueError('The model has neither a detector nor a NeRF branch: nothing to evaluate.')
+    logging.info('No NeRF branch (config.nerf.enabled=False): novel views are not rendered.')
+    nvs = False
+  predict = make_predict_fn(config, model, mesh) if detector else None
+  render = make_render_fn(config, model) if nvs else None
   loader = pipeline.make_loader(config, split, train=False)
   class_names = tuple(config.data.class_names)
   predictions, ground_truths, nvs_records = [], [], []
-  pictured, overlay_logged = 0, logger is None or step is None
+  num_evaluated = 0
+  pictured, overlay_logged = 0, logger is None or step is None or not detector
   for host_batch in loader:
     batch = sharding.device_batch(host_batch, mesh)
-    dets = _to_host(predict(variables, batch))
-    if jax.process_index() == 0 and (pictured < visualize or not overlay_logged):
+    dets = _to_host(predict(variables, batch)) if detector else None
+    if detector and jax.process_index() == 0 and (pictured < visualize or not overlay_logged):
       # Pictures of process 0's own scenes, which come first in the detections gathered in process order.
       for s in range(host_batch['images'].shape[0]):
         if not host_batch['scene_valid'][s] or (pictured >= visualize and overlay_logged):
@@ -128,6 +142,9 @@ def evaluate(config: ml_collections.ConfigDict, model, variables: dict, mesh, *,
     for s in range(len(scene_ids)):
       if not scene_valid[s]:
         continue
+      num_evaluated += 1
+      if not detector:
+        continue
       keep = np.asarray(dets['valid'][s], bool)
       predictions.append({'scene_id': str(scene_ids[s]), 'boxes': np.asarray(dets['boxes'][s])[keep],
                           'scores': np.asarray(dets['scores'][s])[keep],
@@ -135,23 +152,30 @@ def evaluate(config: ml_collections.ConfigDict, model, variables: dict, mesh, *,
       mask = np.asarray(gt_mask[s], bool)
       ground_truths.append({'boxes': np.asarray(gt_boxes[s])[mask], 'labels': np.asarray(gt_labels[s])[mask]})
     if nvs:
-      nvs_records.extend(render_novel_views(config, model, variables, host_batch, out_dir))
-    if 0 < max_scenes <= len(predictions):
+      nvs_records.extend(render_novel_views(config, model, variables, host_batch, out_dir, render=render))
+    if 0 < max_scenes <= num_evaluated:
       predictions, ground_truths = predictions[:max_scenes], ground_truths[:max_scenes]
+      num_evaluated = max_scenes
       break
-  results = metrics.indoor_map(predictions, ground_truths, iou_thresholds=tuple(config.eval.iou_thresholds),
-                               class_names=class_names)
-  results = {k: float(v) for k, v in results.items()}
-  results['num_scenes'] = len(predictions)
+  results: dict[str, Any] = {}
+  if detector:
+    results = metrics.indoor_map(predictions, ground_truths, iou_thresholds=tuple(config.eval.iou_thresholds),
+                                 class_names=class_names)
+    results = {k: float(v) for k, v in results.items()}
+  results['num_scenes'] = num_evaluated
   if nvs_records:
     for key in nvs_records[0]:
       if key != 'scene_id':
-        results[f'nvs_{key}'] = float(np.mean([r[key] for r in nvs_records]))
+        results[f'nvs_{key}'] = float(np.nanmean([r.get(key, np.nan) for r in nvs_records]))
+  if nvs and config.eval.nvs_protocol == 'nearest':
+    results.update(evaluate_novel_views(config, model, variables, split=split, max_scenes=max_scenes,
+                                        out_dir=out_dir, render=render))
   if step is not None:
     results['step'] = int(step)
   if out_dir and jax.process_index() == 0:
     write_results(out_dir, results, predictions, class_names)
-  logging.info('\n%s', metrics.format_ap_table(results, class_names, tuple(config.eval.iou_thresholds)))
+  if detector:
+    logging.info('\n%s', metrics.format_ap_table(results, class_names, tuple(config.eval.iou_thresholds)))
   return results, predictions
 
 
@@ -192,18 +216,21 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
     return rendering.render_image(
         fields['field_fn'], intr, w2c, batch['target_images'].shape[2:4], n.near, n.far, n.n_samples,
         fields['images'][0], fields['features'][0], fields['world2cam'][0], fields['intrinsics'][0],
-        config.model.feature_stride, chunk=n.render_chunk, margin=n.margin)
+        config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
+        min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale, spacing=n.alpha_spacing,
+        n_importance=n.n_importance)
 
   return jax.jit(render, static_argnums=())
 
 
-def render_novel_views(config, model, variables, host_batch, out_dir) -> list[dict]:
+def render_novel_views(config, model, variables, host_batch, out_dir, render=None) -> list[dict]:
   """Renders the first config.eval.nvs_views target views of each valid scene of a host batch; returns per-view
   metric records and writes into out_dir/nvs, per view, `<scene>_view<v>.png` (rendered colour | ground truth |
   rendered depth [| ground-truth depth] | depth scale in metres, `visualize.nvs_comparison`) and
-  `<scene>_view<v>_depth.png` (uint16 millimetres, rendered | ground truth)."""
+  `<scene>_view<v>_depth.png` (uint16 millimetres, rendered | ground truth). `render`: a `make_render_fn` to
+  reuse (built here if None)."""
   import cv2  # pylint: disable=g-import-not-at-top
-  render = make_render_fn(config, model)
+  render = make_render_fn(config, model) if render is None else render
   margin = config.nerf.margin
   records = []
   arrays = {k: v for k, v in host_batch.items() if isinstance(v, np.ndarray) and v.dtype.kind in 'biuf'}
@@ -236,17 +263,53 @@ def render_novel_views(config, model, variables, host_batch, out_dir) -> list[di
   return records
 
 
+def evaluate_novel_views(config: ml_collections.ConfigDict, model, variables: dict, *, split: str | None = None,
+                         max_scenes: int = -1, out_dir: str | None = None, render=None) -> dict[str, Any]:
+  """The paper's novel-view protocol (IBRNet's), `config.eval.nvs_protocol = 'nearest'`: per scene,
+  config.eval.nvs_novel_views novel views evenly spread over its frames, each rendered from the
+  config.eval.nvs_nearest_sources frames nearest to it (`pipeline.nearest_sources`); the metrics are averaged per
+  scene, then over scenes. Runs on this process's first device; the model must have been built for that many
+  source views (it is: the view count is only a shape). Returns {'nvs_nearest_<metric>': mean, 'nvs_nearest_scenes'}
+  and writes the pictures into out_dir/nvs as `<scene>_novel<k>_view0.png` (`render_novel_views`).
+  """
+  e = config.eval
+  render = make_render_fn(config, model) if render is None else render
+  folder = out_dir if jax.process_index() == 0 else None
+  per_scene = []
+  examples = pipeline.novel_view_examples(config, split or config.data.val_split, int(e.nvs_novel_views),
+                                          int(e.nvs_nearest_sources), max_scenes)
+  for scene_examples in examples:
+    records = []
+    for k, example in enumerate(scene_examples):
+      host_batch = {key: np.asarray(value)[None] for key, value in example.items()}
+      host_batch['scene_id'] = np.asarray([f'{example["scene_id"]}_novel{k}'])
+      records.extend(render_novel_views(config, model, variables, host_batch, folder, render=render))
+    keys = [key for key in records[0] if key != 'scene_id']
+    per_scene.append({key: float(np.nanmean([r.get(key, np.nan) for r in records])) for key in keys})
+  results = {f'nvs_nearest_{key}': float(np.nanmean([r.get(key, np.nan) for r in per_scene]))
+             for key in per_scene[0]}
+  results['nvs_nearest_scenes'] = len(per_scene)
+  return results
+
+
 # ----------------------------------------------------------------------------------------------- pictures
 
+# Sections whose fields a run saved before they existed gets from `base_config` (the original's values, which is
+# what those runs computed: every later model / NeRF field defaults to the original's behaviour).
+_BACKFILLED_SECTIONS = ('eval', 'model', 'nerf')
+
+
 def with_eval_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """`config` with any config.eval field it lacks (a run saved before the field existed) set to its default."""
-  defaults = config_defaults.base_config().eval
-  missing = [k for k in defaults if k not in config.eval]
+  """`config` with any config.eval / model / nerf field it lacks (a run saved before the field existed) set to
+  its `base_config` value."""
+  defaults = config_defaults.base_config()
+  missing = [(section, key) for section in _BACKFILLED_SECTIONS for key in defaults[section]
+             if key not in config[section]]
   if not missing:
     return config
   config = ml_collections.ConfigDict(config.to_dict())
-  for key in missing:
-    config.eval[key] = defaults[key]
+  for section, key in missing:
+    config[section][key] = defaults[section][key]
   config.lock()
   return config
 

@@ -127,8 +127,9 @@ def bilinear_sample(image: Array, uv: Array) -> Array:
 
 
 def view_statistics(points: Array, images: Array, features: Array, world2cam: Array, intrinsics: Array,
-                    feature_stride: float, *, remat: bool = True) -> tuple[Array, Array]:
-  """Masked mean and exp(-variance) over views of bilinearly sampled RGB and features (the G-MLP input).
+                    feature_stride: float, *, variance_scale: float = 1.0,
+                    remat: bool = True) -> tuple[Array, Array]:
+  """Masked mean and exp(-k variance) over views of bilinearly sampled RGB and features (the G-MLP input).
 
   One function serves the voxel points (opacity) and the NeRF ray samples, so both use one projection convention.
   Each point is projected once per view at image resolution; the image is sampled at (u, v) and the stride-s
@@ -153,10 +154,13 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
     world2cam: [V, 4, 4] world -> camera.
     intrinsics: [V, 3, 3] at image resolution.
     feature_stride: image pixels per feature pixel (4 for P2).
+    variance_scale: k in exp(-k var). The original's k = 1 leaves the RGB term within a per cent of 1 for any
+      plausible spread of colours in [0, 1] (a variance of 0.005, a metre off a textured surface, gives 0.995);
+      k ~ 1 / (typical variance) spreads it over (0, 1).
     remat: checkpoint the per-view scan body (backward memory independent of V).
 
   Returns:
-    stats: [N, 2 * (3 + Cf)] float32 = [rgb_mean(3), feat_mean(Cf), exp(-rgb_var)(3), exp(-feat_var)(Cf)],
+    stats: [N, 2 * (3 + Cf)] float32 = [rgb_mean(3), feat_mean(Cf), exp(-k rgb_var)(3), exp(-k feat_var)(Cf)],
       population variance (divided by the number of observing views).
     n_views: [N] float32, the number of views that observe each point.
   """
@@ -197,25 +201,27 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
   centred_mean = value_sum * inv_count
   variance = jnp.maximum(square_sum * inv_count - centred_mean * centred_mean, 0.0)
   mean = jnp.where(seen, centred_mean + shift, 0.0)
-  exp_neg_var = jnp.where(seen, jnp.exp(-variance), 0.0)
+  exp_neg_var = jnp.where(seen, jnp.exp(-variance_scale * variance), 0.0)
   stats = jnp.concatenate([mean, exp_neg_var], axis=-1)
   return stats, count
 
 
 def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, images: Array, features: Array,
-                  world2cam: Array, intrinsics: Array, feature_stride: float, *,
-                  remat: bool = True) -> tuple[Array, Array]:
-  """Opacity of each voxel point from the shared G-MLP density: alpha = 1 - exp(-sigma).
+                  world2cam: Array, intrinsics: Array, feature_stride: float, *, variance_scale: float = 1.0,
+                  spacing: float | None = None, remat: bool = True) -> tuple[Array, Array]:
+  """Opacity of each voxel point from the shared G-MLP density: alpha = 1 - exp(-sigma * spacing).
 
-  No sigmoid and no temperature, as the original; gradients are not stopped, so the detection loss trains the
-  G-MLP, the `mapping` and the backbone through alpha. The caller multiplies alpha into the `lift_views` mean and
-  zeroes the voxels no view sees (there the statistics are 0 and alpha is meaningless).
+  No sigmoid and no temperature, as the original (which has no spacing: `spacing=None` means 1); gradients are
+  not stopped, so the detection loss trains the G-MLP, the `mapping` and the backbone through alpha. The caller
+  multiplies alpha into the `lift_views` mean and zeroes the voxels no view sees (there the statistics are 0 and alpha is meaningless).
 
   Args:
     density_fn: pure function (points [N, 3], stats [N, 2 * (3 + Cf)]) -> sigma [N] >= 0, e.g.
       `lambda p, s: GeometryMLP(...).apply({'params': gmlp_params}, p, s, None)[0]`.
     points: [X, Y, Z, 3] world metres (any leading shape works).
-    images, features, world2cam, intrinsics, feature_stride, remat: as `view_statistics`.
+    images, features, world2cam, intrinsics, feature_stride, variance_scale, remat: as `view_statistics`.
+    spacing: the length (metres) over which a voxel's density is integrated, e.g. the NeRF samples' spacing so
+      that a voxel and a ray sample at the same point get the same alpha; None: alpha = 1 - exp(-sigma).
 
   Returns:
     alpha: [X, Y, Z] float32 in [0, 1).
@@ -224,8 +230,10 @@ def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, im
   lead_shape = points.shape[:-1]
   flat_points = jnp.reshape(points, (-1, 3))
   stats, n_views = view_statistics(flat_points, images, features, world2cam, intrinsics, feature_stride,
-                                   remat=remat)
+                                   variance_scale=variance_scale, remat=remat)
   sigma = jnp.reshape(density_fn(flat_points, stats), (-1,)).astype(jnp.float32)
+  if spacing is not None:
+    sigma = sigma * spacing
   # -expm1(-sigma) == 1 - exp(-sigma), exact for small sigma.
   alpha = -jnp.expm1(-sigma)
   return jnp.reshape(alpha, lead_shape), jnp.reshape(n_views, lead_shape)

@@ -1,6 +1,8 @@
 """The NeRF-Det training objective for one device's scenes: head targets + every loss term, as the original sums
 them (all weights 1 by default): focal classification, centerness BCE, axis-aligned IoU, photometric, and the
-optional depth L1. Each term is averaged over the scenes of the batch.
+optional depth L1. Each term is averaged over the scenes of the batch. Beside the terms, a few diagnostics of the
+NeRF branch computed in the step (not in the total): the PSNR of the training rays, the rendered depth's error
+where the targets have depth, and the opacity of the observed voxels.
 """
 
 import jax
@@ -41,9 +43,75 @@ def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict
       the original's all-reduced n_pos; None outside a mapped context.
 
   Returns:
-    dict of scalars: 'total', 'cls', 'centerness', 'bbox', 'n_pos', and 'photometric' / 'depth' / 'ray_valid'
-    (the fraction of rays in the photometric loss) when the NeRF branch ran.
+    dict of scalars: 'total', 'cls', 'centerness', 'bbox', 'n_pos' (with the detector), 'photometric' / 'depth' /
+    'ray_valid' (the fraction of rays in the photometric loss) when the NeRF branch ran ('photometric_coarse'
+    too with coarse-to-fine samples), and the diagnostics of
+    `nerf_diagnostics` (not part of the total).
   """
+  terms: dict[str, jax.Array] = {}
+  total = jnp.zeros((), jnp.float32)
+  if 'cls' in outputs:
+    terms, total = _detection_terms(outputs, batch, config, axis_name)
+
+  if 'nerf' in outputs:
+    n = config.nerf
+    rays = outputs['nerf']
+    photometric = jax.vmap(losses.photometric_loss)(rays['rgb'], rays['target_rgb'], rays['valid'])
+    terms['photometric'] = jnp.mean(photometric)
+    terms['ray_valid'] = jnp.mean(rays['valid'].astype(jnp.float32))
+    total = total + n.photometric_weight * terms['photometric']
+    if 'coarse_rgb' in rays:
+      coarse = jax.vmap(losses.photometric_loss)(rays['coarse_rgb'], rays['target_rgb'], rays['valid'])
+      terms['photometric_coarse'] = jnp.mean(coarse)
+      total = total + n.photometric_weight * n.coarse_weight * terms['photometric_coarse']
+    if n.depth_supervision:
+      depth = jax.vmap(losses.depth_loss)(rays['depth'], rays['target_depth'], rays['valid'])
+      terms['depth'] = jnp.mean(depth)
+      total = total + n.depth_weight * terms['depth']
+  terms.update(nerf_diagnostics(outputs, with_alpha=bool(config.model.use_opacity)))
+  terms['total'] = total
+  return terms
+
+
+ALPHA_QUANTILES = (0.05, 0.5, 0.95)
+
+
+def nerf_diagnostics(outputs: dict, with_alpha: bool = True) -> dict[str, jax.Array]:
+  """What the NeRF branch has learnt, from one step's outputs (gradients stopped; none of it is a loss).
+
+    nerf_psnr        -10 log10 of the per-channel MSE of the valid training rays (colours in [0, 1])
+    nerf_depth_mae   mean |rendered - true depth| (metres) over valid rays whose target pixel has depth
+                     (NaN where none has: the target depth is only loaded with config.data.use_depth)
+    alpha_mean, alpha_q05 / q50 / q95, alpha_above_0.5
+                     opacity of the voxels that at least one view sees (when `with_alpha`: the model
+                     computed the opacity)
+  """
+  out: dict[str, jax.Array] = {}
+  outputs = jax.lax.stop_gradient({k: v for k, v in outputs.items() if k in ('nerf', 'alpha', 'count')})
+  if 'nerf' in outputs:
+    rays = outputs['nerf']
+    valid = rays['valid'].astype(jnp.float32)
+    squared = jnp.sum(jnp.square(rays['rgb'] - rays['target_rgb']), axis=-1)
+    mse = jnp.sum(valid * squared) / (3.0 * jnp.maximum(jnp.sum(valid), 1.0))
+    out['nerf_psnr'] = -10.0 * jnp.log10(jnp.maximum(mse, 1e-10))
+    has_depth = valid * (rays['target_depth'] > 0)
+    error = jnp.abs(rays['depth'] - rays['target_depth'])
+    out['nerf_depth_mae'] = jnp.where(jnp.sum(has_depth) > 0,
+                                      jnp.sum(has_depth * error) / jnp.maximum(jnp.sum(has_depth), 1.0), jnp.nan)
+  if with_alpha and 'alpha' in outputs and 'count' in outputs:
+    seen = outputs['count'] > 0
+    alpha = jnp.where(seen, outputs['alpha'], jnp.nan)
+    quantiles = jnp.nanquantile(alpha.reshape(-1), jnp.asarray(ALPHA_QUANTILES))
+    for q, value in zip(ALPHA_QUANTILES, quantiles):
+      out[f'alpha_q{int(round(q * 100)):02d}'] = value
+    n_seen = jnp.maximum(jnp.sum(seen), 1)
+    out['alpha_mean'] = jnp.sum(jnp.where(seen, outputs['alpha'], 0.0)) / n_seen
+    out['alpha_above_0.5'] = jnp.sum(seen & (outputs['alpha'] > 0.5)) / n_seen
+  return out
+
+
+def _detection_terms(outputs: dict, batch: dict, config: ml_collections.ConfigDict, axis_name: str | None):
+  """The head's loss terms (averaged over scenes) and their weighted sum."""
   h = config.head
   n_levels = len(outputs['cls'])
   cls_logits, ctr_logits, distances = flatten_levels(outputs)
@@ -59,17 +127,4 @@ def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict
                             batch['labels'], batch['box_mask'])
   terms = {k: jnp.mean(v) for k, v in det.items()}
   total = h.cls_weight * terms['cls'] + h.centerness_weight * terms['centerness'] + h.bbox_weight * terms['bbox']
-
-  if 'nerf' in outputs:
-    n = config.nerf
-    rays = outputs['nerf']
-    photometric = jax.vmap(losses.photometric_loss)(rays['rgb'], rays['target_rgb'], rays['valid'])
-    terms['photometric'] = jnp.mean(photometric)
-    terms['ray_valid'] = jnp.mean(rays['valid'].astype(jnp.float32))
-    total = total + n.photometric_weight * terms['photometric']
-    if n.depth_supervision:
-      depth = jax.vmap(losses.depth_loss)(rays['depth'], rays['target_depth'], rays['valid'])
-      terms['depth'] = jnp.mean(depth)
-      total = total + n.depth_weight * terms['depth']
-  terms['total'] = total
-  return terms
+  return terms, total

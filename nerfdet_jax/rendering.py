@@ -45,25 +45,45 @@ def positional_encoding(x: Array, num_freqs: int) -> Array:
   return jnp.concatenate([x, jnp.sin(scaled), jnp.cos(scaled)], axis=-1)
 
 
-def volume_render(sigma: Array, rgb: Array, t: Array) -> dict[str, Array]:
-  """Alpha compositing along ONE ray, as the original (IBRNet-style: no sample spacing, no background).
-
-  alpha_i = 1 - exp(-sigma_i); T_i = prod_{j<i} (1 - alpha_j + 1e-10), T_0 = 1; w_i = alpha_i T_i. The product is
-  an exclusive cumulative sum of log(exp(-sigma_j) + 1e-10) (the same number), whose gradient stays finite for
-  sigma = 0 and for huge sigma, where cumprod's would not.
+def sample_spacing(t: Array, direction: Array) -> Array:
+  """Metres between consecutive samples of one ray: delta_i = (t_{i+1} - t_i) |direction|, the last sample's
+  delta repeating the one before it (no infinite background segment: nothing lies behind the far plane indoors).
 
   Args:
-    sigma: [S] densities >= 0 (per sample, not per metre).
+    t: [S] increasing sample depths (camera z), S >= 2.
+    direction: [3] the ray direction (camera-z 1, so |direction| >= 1 converts depth steps into path length).
+
+  Returns:
+    [S] float32 metres.
+  """
+  steps = jnp.diff(t.astype(jnp.float32))
+  steps = jnp.concatenate([steps, steps[-1:]])
+  return steps * jnp.linalg.norm(direction.astype(jnp.float32))
+
+
+def volume_render(sigma: Array, rgb: Array, t: Array, deltas: Array | None = None) -> dict[str, Array]:
+  """Alpha compositing along ONE ray.
+
+  alpha_i = 1 - exp(-sigma_i delta_i); T_i = prod_{j<i} (1 - alpha_j + 1e-10), T_0 = 1; w_i = alpha_i T_i. With
+  `deltas=None`, delta_i = 1: the original's IBRNet-style rendering (no sample spacing, no background). The product
+  is an exclusive cumulative sum of log(exp(-sigma_j delta_j) + 1e-10) (the same number), whose gradient stays
+  finite for sigma = 0 and for huge sigma, where cumprod's would not.
+
+  Args:
+    sigma: [S] densities >= 0 (per sample without deltas, per metre with them).
     rgb: [S, 3] colours.
     t: [S] sample depths along the ray, metres (camera z).
+    deltas: [S] metres of path each sample stands for (`sample_spacing`), or None.
 
   Returns:
     dict(rgb [3] = sum w c, depth [] = sum w t / (sum w + 1e-8) clamped to [min t, max t] of this ray (the
     original clamps to the range of the whole ray batch), weights [S], opacity [] = sum w).
   """
-  sigma = sigma.astype(jnp.float32)
-  alpha = -jnp.expm1(-sigma)
-  log_pass = jnp.logaddexp(-sigma, jnp.log(_TRANSMITTANCE_EPS))
+  optical = sigma.astype(jnp.float32)
+  if deltas is not None:
+    optical = optical * deltas.astype(jnp.float32)
+  alpha = -jnp.expm1(-optical)
+  log_pass = jnp.logaddexp(-optical, jnp.log(_TRANSMITTANCE_EPS))
   log_transmittance = jnp.concatenate([jnp.zeros((1,), jnp.float32), jnp.cumsum(log_pass)[:-1]])
   weights = alpha * jnp.exp(log_transmittance)
   opacity = jnp.sum(weights)
@@ -166,10 +186,45 @@ def draw_rays(rng: Array, target_images: Array, target_intrinsics: Array, target
               valid=valid)
 
 
+def sample_pdf(edges: Array, weights: Array, u: Array) -> Array:
+  """Inverse-CDF samples of the piecewise-constant density `weights` on the bins between `edges`.
+
+  Args:
+    edges: [B + 1] increasing bin edges (depths).
+    weights: [B] >= 0 (a small floor is added, so an empty ray samples its bins uniformly).
+    u: [N] in [0, 1): a deterministic grid or uniform draws.
+
+  Returns:
+    [N] depths inside [edges[0], edges[-1]], gradient stopped (the samples are where to look, not a function
+    of the field to train).
+  """
+  edges = jnp.asarray(edges, jnp.float32)
+  weights = jax.lax.stop_gradient(jnp.asarray(weights, jnp.float32)) + 1e-5
+  cdf = jnp.concatenate([jnp.zeros((1,), jnp.float32), jnp.cumsum(weights) / jnp.sum(weights)])
+  cdf = cdf.at[-1].set(1.0)
+  index = jnp.searchsorted(cdf, u, side='right')
+  below = jnp.clip(index - 1, 0, edges.shape[0] - 1)
+  above = jnp.clip(index, 0, edges.shape[0] - 1)
+  cdf_below, cdf_above = cdf[below], cdf[above]
+  span = jnp.where(cdf_above - cdf_below < 1e-8, 1.0, cdf_above - cdf_below)
+  fraction = (u - cdf_below) / span
+  return jax.lax.stop_gradient(edges[below] + fraction * (edges[above] - edges[below]))
+
+
+def importance_grid(n_samples: int) -> Array:
+  """The deterministic u of `sample_pdf` at evaluation: bin centres (i + 0.5) / n of [0, 1)."""
+  return (jnp.arange(n_samples, dtype=jnp.float32) + 0.5) / n_samples
+
+
 def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, images: Array, features: Array,
                world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
-               min_observed_samples: int = 9, *, remat: bool = True) -> dict[str, Array]:
+               min_observed_samples: int = 9, *, variance_scale: float = 1.0, spacing: bool = False,
+               fine_u: Array | None = None, remat: bool = True) -> dict[str, Array]:
   """Renders ONE ray from the source views: view statistics at its samples -> field -> volume rendering.
+
+  With `fine_u` (coarse-to-fine, one shared field as the original's unused fine pass would have it), the coarse
+  weights place len(fine_u) more samples (`sample_pdf` on the bins between the coarse samples' midpoints) and the
+  ray is rendered again from all samples, sorted; the coarse rendering is returned as well.
 
   points = origin + t * direction; a sample is observed if at least `min_views` source views see it; the ray is
   valid (enters the loss) if at least `min_observed_samples` samples are observed (the original's "> 8 of 64").
@@ -181,19 +236,40 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     origin: [3] world metres.
     direction: [3] world frame, camera-z 1 in its target camera (t is camera depth).
     t: [S] sample depths, metres.
-    images, features, world2cam, intrinsics, feature_stride, remat: the source views, as
-      `lifting.view_statistics` (images float RGB in [0, 1]).
+    images, features, world2cam, intrinsics, feature_stride, variance_scale, remat: the source views and the
+      statistics, as `lifting.view_statistics` (images float RGB in [0, 1]).
     min_views, min_observed_samples: the observed / valid rules.
+    spacing: alpha = 1 - exp(-sigma delta) with the samples' spacing in metres (`sample_spacing`); False: the
+      original's 1 - exp(-sigma).
+    fine_u: [Sf] in [0, 1) (`importance_grid` at evaluation, sorted uniform draws in training), or None.
 
   Returns:
-    dict(rgb [3], depth [], opacity [], weights [S], observed [S] bool, valid [] bool).
+    dict(rgb [3], depth [], opacity [], weights [S (+ Sf)], observed [S] bool, valid [] bool) and, with
+    fine_u, coarse_rgb [3], coarse_depth [] of the coarse samples alone. The observed / valid rules use the
+    coarse samples.
   """
-  points = origin[None, :] + t[:, None] * direction[None, :]
-  stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, feature_stride,
-                                           remat=remat)
-  sigma, rgb = field_fn(points, stats, direction)
-  out = volume_render(sigma, rgb, t)
+  def statistics(ts):
+    points = origin[None, :] + ts[:, None] * direction[None, :]
+    stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, feature_stride,
+                                             variance_scale=variance_scale, remat=remat)
+    return points, stats, n_views
+
+  def composite(ts, points, stats):
+    sigma, rgb = field_fn(points, stats, direction)
+    return volume_render(sigma, rgb, ts, sample_spacing(ts, direction) if spacing else None)
+
+  points, stats, n_views = statistics(t)
+  out = composite(t, points, stats)
   observed = n_views >= min_views
+  if fine_u is not None:
+    fine_t = sample_pdf(0.5 * (t[1:] + t[:-1]), out['weights'][1:-1], fine_u)
+    fine_points, fine_stats, _ = statistics(fine_t)
+    order = jnp.argsort(jnp.concatenate([t, fine_t]))
+    all_t = jnp.concatenate([t, fine_t])[order]
+    coarse = out
+    out = composite(all_t, jnp.concatenate([points, fine_points])[order],
+                    jnp.concatenate([stats, fine_stats])[order])
+    out['coarse_rgb'], out['coarse_depth'] = coarse['rgb'], coarse['depth']
   out['observed'] = observed
   out['valid'] = jnp.sum(observed) >= min_observed_samples
   return out
@@ -201,7 +277,8 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
 
 def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, images: Array, features: Array,
                 world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
-                min_observed_samples: int = 9, *, remat: bool = True) -> dict[str, Array]:
+                min_observed_samples: int = 9, *, variance_scale: float = 1.0, spacing: bool = False,
+                fine_u: Array | None = None, remat: bool = True) -> dict[str, Array]:
   """`render_ray` vmapped over rays (the source views are shared, not copied per ray).
 
   `field_fn` must be a pure function of arrays so that vmap applies; close it over the parameters:
@@ -213,22 +290,26 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
   Args:
     origins, directions: [R, 3].
     t: [R, S] (one row per ray, e.g. stratified) or [S] (shared).
+    fine_u: [R, Sf], [Sf] (shared) or None.
     the rest: as `render_ray`.
 
   Returns:
     dict(rgb [R, 3], depth [R], opacity [R], weights [R, S], observed [R, S] bool, valid [R] bool).
   """
-  def one_ray(origin, direction, ray_t):
+  def one_ray(origin, direction, ray_t, ray_u):
     return render_ray(field_fn, origin, direction, ray_t, images, features, world2cam, intrinsics,
-                      feature_stride, min_views, min_observed_samples, remat=remat)
+                      feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
+                      spacing=spacing, fine_u=ray_u, remat=remat)
 
-  return jax.vmap(one_ray, in_axes=(0, 0, 0 if t.ndim == 2 else None))(origins, directions, t)
+  u_axis = None if fine_u is None or fine_u.ndim == 1 else 0
+  return jax.vmap(one_ray, in_axes=(0, 0, 0 if t.ndim == 2 else None, u_axis))(origins, directions, t, fine_u)
 
 
 def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_hw: Sequence[int], near: float,
                  far: float, n_samples: int, images: Array, features: Array, source_world2cam: Array,
                  source_intrinsics: Array, feature_stride: float, chunk: int, margin: int = 0,
-                 min_views: int = 2, min_observed_samples: int = 9) -> dict[str, Array]:
+                 min_views: int = 2, min_observed_samples: int = 9, *, variance_scale: float = 1.0,
+                 spacing: bool = False, n_importance: int = 0) -> dict[str, Array]:
   """Renders every pixel of one (target) view with deterministic samples, `chunk` rays at a time.
 
   Rays go through the pixel centres of the margin-cropped image (u in [margin, W - margin), v likewise); chunks
@@ -244,7 +325,8 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
       `lifting.view_statistics`.
     chunk: rays per chunk.
     margin: pixels cropped at each border.
-    min_views, min_observed_samples: as `render_ray`.
+    min_views, min_observed_samples, variance_scale, spacing: as `render_ray`.
+    n_importance: fine samples per ray on `importance_grid` (0: the coarse samples only).
 
   Returns:
     dict(rgb [H', W', 3], depth [H', W'], opacity [H', W'], valid [H', W'] bool), H' = H - 2 margin, W' likewise.
@@ -259,10 +341,12 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
   cam2world = geometry.invert_rigid(jnp.asarray(world2cam, jnp.float32))
   origins, directions = geometry.pixel_rays(pixels, jnp.asarray(intrinsics, jnp.float32), cam2world)
   t = stratified_samples(None, n_samples, near, far)
+  fine_u = importance_grid(n_importance) if n_importance > 0 else None
 
   def one_ray(ray):
     out = render_ray(field_fn, ray[0], ray[1], t, images, features, source_world2cam, source_intrinsics,
-                     feature_stride, min_views, min_observed_samples)
+                     feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
+                     spacing=spacing, fine_u=fine_u)
     return {key: out[key] for key in ('rgb', 'depth', 'opacity', 'valid')}
 
   out = jax.lax.map(one_ray, (origins, directions), batch_size=chunk)

@@ -357,9 +357,10 @@ def _evaluate_and_keep_best(config, model, state, mesh, workdir, step, checkpoin
   variables = {'params': state.params, 'batch_stats': state.batch_stats}
   out_dir = os.path.join(workdir, 'eval', f'step_{step}')
   results, _ = eval_lib.evaluate(config, model, variables, mesh, max_scenes=config.train.eval_max_scenes,
-                                 out_dir=out_dir, logger=logger, step=step)
-  scalar = {k: v for k, v in results.items() if isinstance(v, float) and k.startswith(('mAP', 'mAR'))}
+                                 out_dir=out_dir, logger=logger, step=step,
+                                 nvs=bool(config.eval.nvs and config.nerf.enabled))
+  scalar = {k: v for k, v in results.items() if isinstance(v, float) and k.startswith(('mAP', 'mAR', 'nvs_'))}
   logger.write(step, scalar, prefix='val')
-  if checkpoints.save_best(step, state, results):
+  if ckpt_lib.BEST_METRIC in results and checkpoints.save_best(step, state, results):
     logging.info('New best %s = %.4f at step %d', ckpt_lib.BEST_METRIC, results[ckpt_lib.BEST_METRIC], step)
   return results

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from nerfdet_jax.models.gmlp import GeometryMLP
 from nerfdet_jax.rendering import positional_encoding
@@ -80,3 +81,50 @@ def test_density_nonnegative_colour_in_open_unit_interval():
   assert sigma.shape == (512,) and rgb.shape == (512, 3)
   assert np.all(sigma >= 0) and np.any(sigma > 0) and np.any(sigma == 0)
   assert np.all(rgb > 0) and np.all(rgb < 1)
+
+
+def test_density_activation_and_bias():
+  relu = GeometryMLP(width=16, depth=2, pe_freqs=2, dir_freqs=1, color_width=8)
+  params, points, stats, directions = _init(relu, n_stats=10)
+  for activation, bias in (('softplus', -1.0), ('relu', 0.5)):
+    mlp = GeometryMLP(width=16, depth=2, pe_freqs=2, dir_freqs=1, color_width=8, density_activation=activation,
+                      density_bias=bias)
+    raw = np.asarray(_raw_sigma(relu, params, points, stats))
+    sigma, _ = mlp.apply({'params': params}, points, stats, None)
+    want = np.log1p(np.exp(raw + bias)) if activation == 'softplus' else np.maximum(raw + bias, 0.0)
+    np.testing.assert_allclose(sigma, want, rtol=1e-5, atol=1e-7)
+  with pytest.raises(ValueError, match='density_activation'):
+    GeometryMLP(density_activation='exp').apply({'params': _init(GeometryMLP())[0]}, points, np.zeros((5, 70)))
+
+
+def _raw_sigma(mlp, params, points, stats):
+  """The sigma head's output before the activation, recomputed by hand from the trunk."""
+  encoded = np.concatenate([positional_encoding(points, mlp.pe_freqs), stats], -1)
+  hidden = encoded
+  for index in range(mlp.depth):
+    layer = params[f'trunk_{index}']
+    hidden = np.maximum(hidden @ layer['kernel'] + layer['bias'], 0.0)
+  trunk = np.concatenate([hidden, encoded], -1)
+  return (trunk @ params['sigma_head']['kernel'] + params['sigma_head']['bias'])[:, 0]
+
+
+def test_colour_modes():
+  base = GeometryMLP(width=16, depth=2, pe_freqs=2, dir_freqs=1, color_width=8)
+  params, points, stats, directions = _init(base, n_stats=10)
+  stats = np.asarray(stats).copy()
+  stats[0, :3] = [0.0, 1.0, 0.5]                              # clipped into [1e-3, 1 - 1e-3]
+  mean = np.clip(stats[:, :3], 1e-3, 1 - 1e-3)
+  _, plain = base.apply({'params': params}, points, stats, directions)
+  logit = lambda x: np.log(x) - np.log1p(-x)
+  for mode in ('residual', 'mean'):
+    _, rgb = GeometryMLP(width=16, depth=2, pe_freqs=2, dir_freqs=1, color_width=8, color_mode=mode).apply(
+        {'params': params}, points, stats, directions)
+    want = mean if mode == 'mean' else 1 / (1 + np.exp(-(logit(mean) + logit(np.asarray(plain, np.float64)))))
+    np.testing.assert_allclose(rgb, want, rtol=1e-4, atol=1e-6)
+  # A residual head that outputs 0 renders the sources' mean colour.
+  zero = jax.tree.map(np.asarray, params)
+  zero['color_out'] = {'kernel': np.zeros_like(zero['color_out']['kernel']),
+                       'bias': np.zeros_like(zero['color_out']['bias'])}
+  _, rgb = GeometryMLP(width=16, depth=2, pe_freqs=2, dir_freqs=1, color_width=8, color_mode='residual').apply(
+      {'params': zero}, points, stats, directions)
+  np.testing.assert_allclose(rgb, mean, rtol=1e-5)

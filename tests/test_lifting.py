@@ -352,3 +352,25 @@ def test_lift_and_opacity_memory_does_not_grow_with_views():
                        spec((views, 4, 4), jnp.float32), spec((views, 3, 3), jnp.float32), points)
 
   assert opacity_temp(100) <= 1.3 * opacity_temp(20)
+
+
+def test_variance_scale_and_voxel_spacing_by_hand():
+  stride = 2
+  features, world2cam, intrinsics, points = _scene(3, 12, 16, 2, 24, seed=13, stride=stride)
+  images = np.random.default_rng(14).uniform(size=(3, 12, 16, 3)).astype(np.float32)
+  plain, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride)
+  scaled, _ = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride, variance_scale=40.0)
+  half = plain.shape[1] // 2
+  seen = np.asarray(n_views) > 0
+  # The means do not change; exp(-k var) = exp(-var)^k where some view sees the point, 0 where none does.
+  np.testing.assert_allclose(scaled[:, :half], plain[:, :half], rtol=1e-6)
+  np.testing.assert_allclose(np.asarray(scaled[:, half:])[seen], np.asarray(plain[:, half:])[seen] ** 40.0,
+                             rtol=2e-4, atol=1e-7)
+  np.testing.assert_array_equal(np.asarray(scaled)[~seen], 0.0)
+  assert np.any(np.asarray(scaled[:, half:])[seen] < 0.9 * np.asarray(plain[:, half:])[seen])
+
+  density_fn = lambda p, s: jnp.sum(s, axis=-1)
+  alpha, _ = lifting.voxel_opacity(density_fn, points, images, features, world2cam, intrinsics, stride,
+                                   variance_scale=40.0, spacing=0.25)
+  sigma = np.asarray(scaled, np.float64).sum(-1)
+  np.testing.assert_allclose(alpha, 1 - np.exp(-0.25 * sigma), rtol=1e-5, atol=1e-6)

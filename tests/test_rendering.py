@@ -360,3 +360,66 @@ def test_nerf_branch_memory_does_not_grow_with_views():
     return compiled.memory_analysis().temp_size_in_bytes
 
   assert temp(100) <= 1.3 * temp(20)
+
+
+# ---------------------------------------------------------------------------------------------- spacing, coarse-to-fine
+
+
+def test_sample_spacing_and_rendering_with_deltas():
+  t = np.array([1.0, 1.5, 2.5, 4.0], np.float32)
+  direction = np.array([0.3, -0.4, 1.0], np.float32)       # |d| = sqrt(1.25)
+  deltas = np.asarray(rendering.sample_spacing(t, direction))
+  np.testing.assert_allclose(deltas, np.array([0.5, 1.0, 1.5, 1.5]) * np.sqrt(1.25), rtol=1e-6)
+  sigma = np.array([0.4, 2.0, 0.1, 3.0], np.float32)
+  rgb = np.random.default_rng(4).uniform(size=(4, 3)).astype(np.float32)
+  out = rendering.volume_render(sigma, rgb, t, deltas)
+  # The same as the spacing-free rendering of the optical depths sigma * delta.
+  want_rgb, want_depth, want_weights = _render_np(sigma * deltas, rgb, t)
+  np.testing.assert_allclose(out['weights'], want_weights, rtol=1e-5, atol=1e-7)
+  np.testing.assert_allclose(out['rgb'], want_rgb, rtol=1e-5)
+  np.testing.assert_allclose(out['depth'], want_depth, rtol=1e-5)
+  # One sample: alpha = 1 - exp(-sigma delta).
+  one = rendering.volume_render(np.array([2.0], np.float32), rgb[:1], t[:1], np.array([0.3], np.float32))
+  np.testing.assert_allclose(one['opacity'], 1 - np.exp(-0.6), rtol=1e-6)
+
+
+def test_sample_pdf_closed_forms():
+  edges = np.array([0.0, 1.0, 2.0, 4.0], np.float32)
+  u = np.asarray(rendering.importance_grid(8))
+  np.testing.assert_allclose(u, (np.arange(8) + 0.5) / 8)
+  # All the weight in the middle bin: every sample inside [1, 2], spread linearly in u (up to the 1e-5 floor).
+  inside = np.asarray(rendering.sample_pdf(edges, np.array([0.0, 1.0, 0.0], np.float32), u))
+  np.testing.assert_allclose(inside, 1.0 + u, atol=1e-4)
+  # Weights proportional to the bin widths: the samples are the linear map of u onto [0, 4].
+  uniform = np.asarray(rendering.sample_pdf(edges, np.array([1.0, 1.0, 2.0], np.float32), u))
+  np.testing.assert_allclose(uniform, 4.0 * u, rtol=1e-5)
+  # No gradient flows into the weights (the samples only say where to look).
+  grad = jax.grad(lambda w: jnp.sum(rendering.sample_pdf(edges, w, u)))(np.array([1.0, 2.0, 3.0], np.float32))
+  np.testing.assert_array_equal(grad, 0.0)
+
+
+def test_render_ray_coarse_to_fine_finds_a_thin_wall():
+  """A thin slab of density [1.9, 2.05] m holding one coarse sample (2.0): the coarse pass puts the surface at
+  that sample, the fine samples that its weights place find the slab's front, and the fine depth moves there; the
+  coarse outputs are the plain rendering of the coarse samples."""
+  images, features, world2cam, intrinsics, stride = _sources()
+  origin = np.array([0.1, -0.2, 0.0], np.float32)
+  direction = np.array([0.05, 0.02, 1.0], np.float32)
+  t = np.linspace(0.5, 4.5, 9).astype(np.float32)            # step 0.5: 2.0 is a sample
+
+  def field_fn(points, stats, ray_direction):
+    z = points[:, 2]
+    sigma = jnp.where((z >= 1.9) & (z <= 2.05), 50.0, 0.0)
+    return sigma, stats[:, :3] + 0.0 * ray_direction
+
+  render = lambda u: rendering.render_ray(field_fn, origin, direction, t, images, features, world2cam, intrinsics,
+                                          stride, spacing=True, fine_u=u)
+  plain = jax.jit(lambda: render(None))()
+  fine = jax.jit(render)(rendering.importance_grid(16))
+  np.testing.assert_allclose(fine['coarse_rgb'], plain['rgb'], rtol=1e-6)
+  np.testing.assert_allclose(fine['coarse_depth'], plain['depth'], rtol=1e-6)
+  assert fine['weights'].shape == (9 + 16,)
+  # The rays' z equals t (camera along +z): the coarse depth is the sample at 2.0, the fine one the slab's front.
+  np.testing.assert_allclose(plain['depth'], 2.0, atol=1e-3)
+  assert 1.89 <= float(fine['depth']) <= 1.96, float(fine['depth'])
+  assert float(fine['opacity']) > 0.99

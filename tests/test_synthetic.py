@@ -258,3 +258,17 @@ def test_mismatching_or_foreign_folder_is_an_error(tiny_root, tmp_path):
   (foreign / 'notes.txt').write_text('mine')
   with pytest.raises(ValueError, match='not a synthetic dataset folder'):
     synthetic.ensure_dataset(_tiny_data_config(foreign), progress=False)
+
+
+def test_surface_distance_by_hand():
+  import types
+  room = types.SimpleNamespace(room_lo=np.array([-2.0, -2.0, 0.0]), room_hi=np.array([2.0, 2.0, 3.0]),
+                               part_lo=np.array([[0.0, 0.0, 0.0]]), part_hi=np.array([1.0, 1.0, 1.0]))
+  points = np.array([[-1.0, -1.0, 1.5],    # free: 1 m to the walls at x = -2, y = -2
+                     [0.5, 0.5, 1.2],      # free: 0.2 m above the part's top
+                     [0.5, 0.5, 0.9],      # inside the part: 0.1 m under its top
+                     [1.5, 1.5, 1.5],      # free: to the part's corner edge (0.5, 0.5 in x, y) and walls 0.5
+                     [3.0, 0.0, 1.0]])     # outside the room: 1 m beyond the wall x = 2
+  distance, free = synthetic.surface_distance(room, points)
+  np.testing.assert_allclose(distance, [1.0, 0.2, 0.1, 0.5, 1.0], atol=1e-9)
+  np.testing.assert_array_equal(free, [True, True, False, True, False])

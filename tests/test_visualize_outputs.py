@@ -203,9 +203,12 @@ def test_shown_predictions_and_old_run_configs():
   config = config_utils.load_config('configs/synthetic.py:tiny')
   old = config.to_dict()
   del old['eval']['visualize_score_thr'], old['eval']['visualize_views']
+  del old['nerf']['color_mode'], old['nerf']['density_activation'], old['model']['detector']
   import ml_collections  # pylint: disable=import-outside-toplevel
   filled = eval_lib.with_eval_defaults(ml_collections.ConfigDict(old))
   assert filled.eval.visualize_score_thr == config.eval.visualize_score_thr and filled.eval.visualize_views == 3
+  # A run saved before the NeRF options existed computed the original's field.
+  assert (filled.nerf.color_mode, filled.nerf.density_activation, filled.model.detector) == ('mlp', 'relu', True)
 
 
 # ----------------------------------------------------------------------------------------------- the commands

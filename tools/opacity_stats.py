@@ -1,85 +1,123 @@
-"""How much geometry the shared G-MLP has learnt: the opacity of the voxels the views see, and the rendered depth.
+"""How much geometry the shared G-MLP has learnt: the opacity of the voxels the views see, against the surfaces.
 
-  .venv/bin/python tools/opacity_stats.py --ckpt=runs/synthetic [--scenes=4] [--split=validation] [--init]
+  .venv/bin/python tools/opacity_stats.py --ckpt=runs/synthetic [--scenes=8] [--split=validation] [--init]
+      [--config=configs/synthetic.py]   (with --init: the config to initialise)
 
 For a checkpoint (a training workdir, or one of its step folders) and the config it was trained with, runs the
-model in training mode (the NeRF branch on: rays from the target views) on the first --scenes scenes of --split and
-prints one JSON line: quantiles of alpha over the observed voxels, and of the rendered and the true depth of the
-valid rays (true depth only where the dataset has it). An alpha near 1 everywhere means the opacity weighting is
-a constant and the volume carries no geometry (README, Results). Training mode only for the rays and samples: the
-BatchNorm statistics are the checkpoint's when the config freezes them, else the batch's.
+model in evaluation mode (the evaluation's views, no origin shift; the NeRF branch's rays from the held-out target
+view with deterministic samples) on the first --scenes scenes of --split and prints one JSON line:
+  - quantiles of alpha over the observed voxels, its mean and the share above 0.95;
+  - on the synthetic rooms, from the generator's geometry: the share of alpha > 0.5 at observed voxels within one
+    voxel edge of a surface ('surface') and at those in free space farther than 0.5 m from any surface ('free'):
+    a density that follows the scene has the first high and the second low;
+  - quantiles of the rendered and the true depth of the valid rays, and their mean absolute difference.
 """
 
 import json
-import os
-import sys
 
 from absl import app
 from absl import flags
 import jax
 import jax.numpy as jnp
+from ml_collections import config_flags
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from nerfdet_jax import checkpoint
+from nerfdet_jax import eval_lib
+from nerfdet_jax import geometry
+from nerfdet_jax import train_lib
+from nerfdet_jax.data import builders
+from nerfdet_jax.data import pipeline
+from nerfdet_jax.data import synthetic
 
-from nerfdet_jax import checkpoint  # noqa: E402
-from nerfdet_jax import train_lib  # noqa: E402
-from nerfdet_jax.data import builders  # noqa: E402
-from nerfdet_jax.data import pipeline  # noqa: E402
-
-_CKPT = flags.DEFINE_string('ckpt', None, 'training workdir or checkpoint step folder', required=True)
-_SCENES = flags.DEFINE_integer('scenes', 4, 'scenes to average over')
-_SPLIT = flags.DEFINE_string('split', 'validation', 'dataset split')
-_INIT = flags.DEFINE_bool('init', False, 'use freshly initialised variables (seed 0) instead of the checkpoint\'s')
+_CKPT = flags.DEFINE_string('ckpt', None, 'training workdir or checkpoint step folder (not needed with --init)')
+_CONFIG = config_flags.DEFINE_config_file('config', None, 'with --init: the config to initialise', lock_config=True)
+_SCENES = flags.DEFINE_integer('scenes', 8, 'scenes to average over')
+_SPLIT = flags.DEFINE_string('split', None, 'dataset split (default: config.data.val_split)')
+_INIT = flags.DEFINE_bool('init', False, 'use freshly initialised variables (seed 0) instead of a checkpoint\'s')
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+FREE_DISTANCE = 0.5    # metres: "in front of a surface", well away from it
 
 
 def _quantiles(values: np.ndarray) -> list[float] | None:
   return [round(float(q), 3) for q in np.quantile(values, QUANTILES)] if values.size else None
 
 
+def surface_shares(room: synthetic.Room, points: np.ndarray, alpha: np.ndarray, observed: np.ndarray,
+                   voxel_edge: float) -> tuple[np.ndarray, np.ndarray]:
+  """alpha > 0.5 indicators at observed voxels near a surface and in free space > FREE_DISTANCE from one."""
+  distance, free = synthetic.surface_distance(room, points.reshape(-1, 3))
+  alpha, observed = alpha.reshape(-1), observed.reshape(-1)
+  near = observed & (distance <= voxel_edge)
+  far = observed & free & (distance > FREE_DISTANCE)
+  return alpha[near] > 0.5, alpha[far] > 0.5
+
+
 def main(argv):
   del argv
-  workdir, state_dir = checkpoint.resolve_checkpoint(_CKPT.value)
-  config = checkpoint.load_run_config(workdir)
+  if _INIT.value:
+    if _CONFIG.value is None:
+      raise app.UsageError('--init needs --config=<config file[:variant]>.')
+    config, restored = _CONFIG.value, None
+  else:
+    if not _CKPT.value:
+      raise app.UsageError('--ckpt=<run folder or checkpoint step folder> is required (or --init --config=...).')
+    workdir, state_dir = checkpoint.resolve_checkpoint(_CKPT.value)
+    config = eval_lib.with_eval_defaults(checkpoint.load_run_config(workdir))
+    restored = checkpoint.restore_variables(state_dir)
   with config.unlocked():
-    # Load the target views' depth and draw the rays where it is known, to compare with; only the losses (not
-    # computed here) would read it otherwise.
-    config.data.use_depth = True
-    config.nerf.depth_supervision = config.nerf.enabled
+    config.data.use_depth = True        # the true depth of the rays, to compare with
+    config.data.worker_count = 0
   builders.ensure_prepared(config.data, progress=False)
   model = train_lib.create_model(config)
-  if _INIT.value:
+  if restored is None:
     restored = dict(train_lib.init_variables(config, model), step=0)
-  else:
-    restored = checkpoint.restore_variables(state_dir)
   variables = {'params': restored['params'], 'batch_stats': restored['batch_stats']}
-  loader = pipeline.make_loader(config, _SPLIT.value, train=True, batch_size=1, process_index=0, process_count=1)
+  split = _SPLIT.value or config.data.val_split
+  loader = pipeline.make_loader(config, split, train=False, batch_size=1, process_index=0, process_count=1)
+  render = bool(config.nerf.enabled)
 
   @jax.jit
-  def run(variables, batch, key):
-    out, _ = model.apply(variables, batch, train=True, render=config.nerf.enabled, rngs={'nerf': key},
-                         mutable=['batch_stats'])
-    return out
+  def run(variables, batch):
+    return model.apply(variables, batch, train=False, render=render)
 
-  alphas, depths, true_depths = [], [], []
-  for index in range(_SCENES.value):
-    batch = {k: jnp.asarray(v) for k, v in next(loader).items() if k != 'scene_id'}
-    out = run(variables, batch, jax.random.key(index, impl=config.rng_impl))
-    alphas.append(np.asarray(out['alpha'])[np.asarray(out['count']) > 0])
+  settings = synthetic.generator_settings(config.data) if config.data.name == 'synthetic_rooms' else None
+  m = config.model
+  voxel_edge = float(max(m.voxel_size))
+  alphas, near_hits, far_hits, depths, true_depths = [], [], [], [], []
+  for index, host_batch in enumerate(loader):
+    if index >= _SCENES.value:
+      break
+    batch = {k: jnp.asarray(v) for k, v in host_batch.items() if k != 'scene_id'}
+    out = jax.device_get(run(variables, batch))
+    alpha, observed = np.asarray(out['alpha'][0]), np.asarray(out['count'][0]) > 0
+    alphas.append(alpha[observed])
+    if settings is not None:
+      scene_id = str(host_batch['scene_id'][0])
+      split_name, scene_index = scene_id.rsplit('_', 1)
+      room = synthetic.generate_room(settings, split_name, int(scene_index))
+      points = np.asarray(geometry.voxel_points(jnp.asarray(host_batch['origin'][0]), m.n_voxels, m.voxel_size))
+      near, far = surface_shares(room, points, alpha, observed, voxel_edge)
+      near_hits.append(near)
+      far_hits.append(far)
     if 'nerf' in out:
-      valid = np.asarray(out['nerf']['valid']).astype(bool)
-      depths.append(np.asarray(out['nerf']['depth'])[valid])
-      true = np.asarray(out['nerf']['target_depth'])[valid]
-      true_depths.append(true[true > 0])
+      valid = np.asarray(out['nerf']['valid'][0]).astype(bool)
+      true = np.asarray(out['nerf']['target_depth'][0])
+      has = valid & (true > 0)
+      depths.append(np.asarray(out['nerf']['depth'][0])[has])
+      true_depths.append(true[has])
   alpha = np.concatenate(alphas)
-  record = {'ckpt': 'init' if _INIT.value else state_dir, 'step': restored['step'], 'scenes': _SCENES.value,
-            'quantiles': QUANTILES,
-            'alpha_mean': round(float(alpha.mean()), 3), 'alpha': _quantiles(alpha),
-            'alpha_above_0.95': round(float(np.mean(alpha > 0.95)), 3)}
+  record = {'ckpt': 'init' if _INIT.value else state_dir, 'step': int(restored['step']), 'split': split,
+            'scenes': len(alphas), 'quantiles': QUANTILES, 'alpha_mean': round(float(alpha.mean()), 3),
+            'alpha': _quantiles(alpha), 'alpha_above_0.95': round(float(np.mean(alpha > 0.95)), 3)}
+  if near_hits:
+    record['surface_alpha_above_0.5'] = round(float(np.mean(np.concatenate(near_hits))), 3)
+    record['free_alpha_above_0.5'] = round(float(np.mean(np.concatenate(far_hits))), 3)
   if depths:
-    record['rendered_depth'] = _quantiles(np.concatenate(depths))
-    record['true_depth'] = _quantiles(np.concatenate(true_depths))
+    depth, true = np.concatenate(depths), np.concatenate(true_depths)
+    record['rendered_depth'] = _quantiles(depth)
+    record['true_depth'] = _quantiles(true)
+    record['depth_mae'] = round(float(np.mean(np.abs(depth - true))), 3) if depth.size else None
   print(json.dumps(record))
 
 

@@ -175,7 +175,8 @@ def _text(value) -> str:
   return value.decode() if isinstance(value, bytes) else str(value)
 
 
-def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Generator) -> dict:
+def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Generator,
+                       views: tuple[Sequence[int], Sequence[int]] | None = None) -> dict:
   """One scene of the batch contract from a prepared record (a dict as the TFDS data source returns it).
 
   Args:
@@ -183,6 +184,8 @@ def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Gener
       intrinsics [3, 3] at the jpg resolution, boxes [K, 6], box_nyu40_ids [K]; optional scene_valid.
     options: see SceneOptions.
     rng: the draw's generator (views, origin shift).
+    views: (source frame indices, target frame indices) to use instead of a random draw (their counts must be
+      options.n_images - n_targets and n_targets); a frame that does not decode is then an error.
 
   Returns:
     The per-scene arrays of the module docstring (no leading S axis).
@@ -198,7 +201,19 @@ def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Gener
   usable = list(range(len(frames)))
   decoded: dict[int, np.ndarray] = {}
   bad: list[int] = []
-  while True:
+  while views is not None:
+    chosen = [int(i) for i in list(views[0]) + list(views[1])]
+    if len(views[0]) != n_sources or len(views[1]) != options.n_targets:
+      raise ValueError(f'{scene_id}: {len(views[0])} sources and {len(views[1])} targets given, the options ask '
+                       f'for {n_sources} and {options.n_targets}.')
+    for index in chosen:
+      if index not in decoded:
+        image = decode_jpeg(frames[index])
+        if image is None:
+          raise ValueError(f'{scene_id}: frame {index} does not decode as a JPEG; prepare the dataset again.')
+        decoded[index] = image
+    break
+  while views is None:
     if len(usable) < options.n_images:
       _warn_once(scene_id, 'few-frames', '%s has %d usable frames, fewer than the %d drawn: sources are sampled '
                  'with replacement.', scene_id, len(usable), options.n_images)
@@ -219,7 +234,7 @@ def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Gener
     log.warning('%s: skipped %d frame(s) that do not decode (%d so far in this draw).', scene_id,
                 len(set(failed)), len(bad))
 
-  def views(indices):
+  def load_views(indices):
     images, intrinsics, world2cam = [], [], []
     for index in indices:
       image, scaled = resize_and_pad(decoded[index], base_intrinsics, (height, width))
@@ -232,8 +247,8 @@ def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Gener
             np.asarray(world2cam, np.float32).reshape(count, 4, 4))
 
   source_ids, target_ids = chosen[:n_sources], chosen[n_sources:]
-  images, intrinsics, world2cam = views(source_ids)
-  target_images, target_intrinsics, target_world2cam = views(target_ids)
+  images, intrinsics, world2cam = load_views(source_ids)
+  target_images, target_intrinsics, target_world2cam = load_views(target_ids)
 
   target_depth = np.zeros((len(target_ids), height, width), np.float32)
   if options.use_depth:
@@ -267,6 +282,54 @@ def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Gener
       'boxes': padded_boxes, 'labels': padded_labels, 'box_mask': box_mask,
       'scene_valid': np.bool_(record.get('scene_valid', True)), 'scene_id': np.str_(scene_id),
   }
+
+
+def nearest_sources(cam2world: np.ndarray, target: int, count: int, metres_per_radian: float = 1.0) -> np.ndarray:
+  """The `count` frames nearest to frame `target` (itself excluded), by camera distance plus viewing angle.
+
+  distance_i = |c_i - c_t| + metres_per_radian * angle(z_i, z_t), with c the camera centres and z the viewing
+  directions (the cameras' +z axes): IBRNet's choice of source views near a novel view, in one score. Ties keep
+  frame order. With fewer than `count` other frames, all of them (nearest first) repeat to fill.
+
+  Args:
+    cam2world: [F, 4, 4] camera -> world.
+    target: the novel view's frame index.
+    count: source views wanted.
+
+  Returns:
+    [count] int64 frame indices, nearest first.
+  """
+  cam2world = np.asarray(cam2world, np.float64)
+  centres, axes = cam2world[:, :3, 3], cam2world[:, :3, 2]
+  axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
+  angle = np.arccos(np.clip(axes @ axes[target], -1.0, 1.0))
+  score = np.linalg.norm(centres - centres[target], axis=-1) + metres_per_radian * angle
+  order = [i for i in np.argsort(score, kind='stable') if i != target]
+  if not order:
+    raise ValueError('A novel view needs at least one other frame as its source.')
+  return np.asarray([order[i % len(order)] for i in range(count)], np.int64)
+
+
+def novel_view_examples(config, split: str, n_views: int, n_sources: int, max_scenes: int = -1):
+  """The novel-view protocol of IBRNet (and of NeRF-Det's paper): per scene, `n_views` novel views evenly spread
+  over its frames, each with the `n_sources` frames nearest to it (`nearest_sources`) as sources.
+
+  Yields per-scene lists of examples (each the batch contract with one target view and no leading axis), in the
+  split's order, in this process; no origin shift.
+  """
+  path, scenes = _split_scenes(config.data, split)
+  options = dataclasses.replace(scene_options(config, train=False), n_images=n_sources + 1, n_targets=1)
+  source = SceneSource(path, split, list(range(len(scenes))), [True] * len(scenes),
+                       [s['scene_id'] for s in scenes])
+  for position in range(len(source) if max_scenes < 0 else min(max_scenes, len(source))):
+    record = source[position]
+    cam2world = np.asarray(record['cam2world'], np.float64).reshape(-1, 4, 4)
+    num_frames = len(cam2world)
+    targets = np.unique(np.linspace(0, num_frames - 1, min(n_views, num_frames)).round().astype(np.int64))
+    rng = eval_rng(options.eval_seed, _text(record['scene_id']))
+    yield [make_scene_example(record, options, rng, views=(np.sort(nearest_sources(cam2world, int(t), n_sources)),
+                                                           [int(t)]))
+           for t in targets]
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -395,6 +395,34 @@ class Room:
     return np.array([NYU40_IDS[name] for name in self.object_classes], np.int64)
 
 
+def surface_distance(room: Room, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """Distance from world points to the nearest surface of a room (walls, floor, ceiling, furniture parts).
+
+  Args:
+    room: the scene.
+    points: [N, 3] world metres.
+
+  Returns:
+    distance: [N] metres to the nearest surface, >= 0 (inside a part: to that part's boundary; outside the room:
+      to the room's boundary).
+    free: [N] bool, the point lies in the room's free space (inside the room, outside every part).
+  """
+  points = np.asarray(points, np.float64)
+  inside_room = np.all((points > room.room_lo) & (points < room.room_hi), axis=-1)
+  to_walls = np.minimum(points - room.room_lo, room.room_hi - points).min(-1)      # inside: to the nearest face
+  outside_room = np.linalg.norm(np.maximum(np.maximum(room.room_lo - points, points - room.room_hi), 0.0), axis=-1)
+  distance = np.where(inside_room, to_walls, outside_room)
+  inside_part = np.zeros(len(points), bool)
+  for lo, hi in zip(room.part_lo, room.part_hi):
+    gap = np.maximum(np.maximum(lo - points, points - hi), 0.0)
+    outside = np.linalg.norm(gap, axis=-1)
+    within = np.all((points >= lo) & (points <= hi), axis=-1)
+    depth_inside = np.minimum(points - lo, hi - points).min(-1)
+    distance = np.minimum(distance, np.where(within, depth_inside, outside))
+    inside_part |= within
+  return distance, inside_room & ~inside_part
+
+
 def _look_at(position: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
   """cam2world [4, 4] with OpenCV axes looking from position at target, rolled about the view axis."""
   forward = target - position

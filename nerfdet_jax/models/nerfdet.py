@@ -52,7 +52,9 @@ class NeRFDet(nn.Module):
   def _gmlp(self, **kwargs) -> gmlp_lib.GeometryMLP:
     n = self.config.nerf
     return gmlp_lib.GeometryMLP(width=n.mlp_width, depth=n.mlp_depth, pe_freqs=n.pe_freqs,
-                                dir_freqs=n.dir_freqs, color_width=n.color_width, **kwargs)
+                                dir_freqs=n.dir_freqs, color_width=n.color_width,
+                                density_activation=n.density_activation, density_bias=n.density_bias,
+                                color_mode=n.color_mode, **kwargs)
 
   def uses_gmlp(self) -> bool:
     return bool(self.config.model.use_opacity or self.config.nerf.enabled)
@@ -75,7 +77,9 @@ class NeRFDet(nn.Module):
       dict with 'cls' / 'ctr' / 'reg': lists over the 3 levels of [S, X_l, Y_l, Z_l, K] / [...] / [..., 6]
       (reg = positive face distances in metres), 'count' [S, X, Y, Z] views that see each voxel, 'alpha'
       [S, X, Y, Z] opacity (ones when the opacity is off) and, when rendering, 'nerf': dict of per-ray arrays
-      [S, R, ...]: rgb, depth, valid (the ray mask), target_rgb, target_depth.
+      [S, R, ...]: rgb, depth, valid (the ray mask), target_rgb, target_depth (0 where unknown), opacity (sum of
+      the weights), view and pixels (u, v) of the target pixel, and coarse_rgb with config.nerf.n_importance. Without the detector (config.model.detector
+      False) there are no 'cls' / 'ctr' / 'reg'.
     """
     cfg = self.config
     m, n = cfg.model, cfg.nerf
@@ -123,23 +127,31 @@ class NeRFDet(nn.Module):
         return gmlp.apply({'params': gmlp_params}, pts, stats, jnp.broadcast_to(direction, pts.shape))
 
     if m.use_opacity:
-      opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride)[0]
+      voxel_spacing = float(sum(m.voxel_size) / len(m.voxel_size)) if n.alpha_spacing else None
+      opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride,
+                                                             variance_scale=n.variance_scale,
+                                                             spacing=voxel_spacing)[0]
       alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics)
+      outputs['alpha'] = alpha
+      if n.opacity_grad_scale != 1.0:
+        # The value is alpha; the detection loss's gradient reaches the G-MLP scaled (0: not at all).
+        scale = float(n.opacity_grad_scale)
+        alpha = scale * alpha + (1.0 - scale) * jax.lax.stop_gradient(alpha)
       # volume * alpha[..., None], written as an einsum so that alpha's gradient is a batched dot: XLA:CPU ran
       # the multiply + channel reduction that the broadcast's transpose gives ~25x slower.
       volume = jnp.einsum('...c,...->...c', volume, alpha)
-      outputs['alpha'] = alpha
     else:
       outputs['alpha'] = jnp.ones_like(count)
     volume = jnp.where(count[..., None] > 0, volume, 0.0)
 
-    # ---- 3D neck + head.
-    levels = neck3d.FastIndoorImVoxelNeck(out_channels=m.neck_channels, n_blocks=tuple(m.neck_blocks),
-                                          conv_impl=m.conv3d_impl, dtype=dtype, name='neck')(
-                                              volume.astype(dtype), train=train)
-    head_out = head_lib.ImVoxelHead(n_classes=cfg.head.n_classes, n_levels=len(levels), conv_impl=m.conv3d_impl,
-                                    dtype=dtype, name='head')(levels)
-    outputs.update(head_out)
+    # ---- 3D neck + head (absent in a NeRF-only model).
+    if m.detector:
+      levels = neck3d.FastIndoorImVoxelNeck(out_channels=m.neck_channels, n_blocks=tuple(m.neck_blocks),
+                                            conv_impl=m.conv3d_impl, dtype=dtype, name='neck')(
+                                                volume.astype(dtype), train=train)
+      head_out = head_lib.ImVoxelHead(n_classes=cfg.head.n_classes, n_levels=len(levels),
+                                      conv_impl=m.conv3d_impl, dtype=dtype, name='head')(levels)
+      outputs.update(head_out)
 
     if return_fields:
       if not n.enabled:
@@ -160,34 +172,44 @@ class NeRFDet(nn.Module):
     stride = self.config.model.feature_stride
     num_scenes = rgb01.shape[0]
     use_depth = bool(n.depth_supervision)
-    keys = jax.random.split(rng, num_scenes) if rng is not None else [None] * num_scenes
+    if rng is None:
+      # Evaluation: every scene gets the same fixed draw, so a scene renders alike whatever it is batched with.
+      keys = jax.random.split(jax.random.key(0), 1)[jnp.zeros((num_scenes,), jnp.int32)]
+    else:
+      keys = jax.random.split(rng, num_scenes)
 
     def one_scene(key, t_images, t_intr, t_w2c, t_depth, images, feats, w2c, intr):
-      if key is None:
-        ray_key = sample_key = jax.random.key(0)
-      else:
-        ray_key, sample_key = jax.random.split(key)
+      ray_key, sample_key = jax.random.split(key)
+      # With depth supervision only pixels with depth are drawn; otherwise the depth (0 where unknown) is read
+      # at the drawn pixels for the logs.
       rays = rendering.draw_rays(ray_key, t_images, t_intr, t_w2c, n.n_rays, n.margin,
                                  t_depth if use_depth else None)
+      rays['depth'] = t_depth[rays['view'], rays['pixels'][:, 1].astype(jnp.int32),
+                              rays['pixels'][:, 0].astype(jnp.int32)]
       num_rays = rays['origins'].shape[0]
+      fine_u = None
       if train:
-        t = jax.vmap(lambda k: rendering.stratified_samples(k, n.n_samples, n.near, n.far))(
-            jax.random.split(sample_key, num_rays))
+        sample_key, fine_key = jax.random.split(sample_key)
+        t = rendering.stratified_samples(sample_key, n.n_samples, n.near, n.far, batch_shape=(num_rays,))
+        if n.n_importance > 0:
+          fine_u = jnp.sort(jax.random.uniform(fine_key, (num_rays, n.n_importance)), axis=-1)
       else:
-        t = jnp.broadcast_to(rendering.stratified_samples(None, n.n_samples, n.near, n.far),
-                             (num_rays, n.n_samples))
+        t = rendering.stratified_samples(None, n.n_samples, n.near, n.far)
+        if n.n_importance > 0:
+          fine_u = rendering.importance_grid(n.n_importance)
       out = rendering.render_rays(field_fn, rays['origins'], rays['directions'], t, images, feats, w2c, intr,
-                                  stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples)
+                                  stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples,
+                                  variance_scale=n.variance_scale, spacing=n.alpha_spacing, fine_u=fine_u)
       valid = out['valid']
       if use_depth:
         valid = valid & (rays['depth'] > 0)
-      return dict(rgb=out['rgb'], depth=out['depth'], valid=valid, target_rgb=rays['rgb'],
-                  target_depth=rays['depth'])
+      result = dict(rgb=out['rgb'], depth=out['depth'], valid=valid, target_rgb=rays['rgb'],
+                    target_depth=rays['depth'], opacity=out['opacity'], view=rays['view'], pixels=rays['pixels'])
+      if fine_u is not None:
+        result['coarse_rgb'] = out['coarse_rgb']
+      return result
 
-    per_scene = []
-    for s in range(num_scenes):
-      per_scene.append(one_scene(
-          keys[s], batch['target_images'][s], batch['target_intrinsics'][s].astype(jnp.float32),
-          batch['target_world2cam'][s].astype(jnp.float32), batch['target_depth'][s].astype(jnp.float32),
-          rgb01[s], mapped[s], world2cam[s], intrinsics[s]))
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *per_scene)
+    return jax.vmap(one_scene)(
+        keys, batch['target_images'], batch['target_intrinsics'].astype(jnp.float32),
+        batch['target_world2cam'].astype(jnp.float32), batch['target_depth'].astype(jnp.float32),
+        rgb01, mapped, world2cam, intrinsics)

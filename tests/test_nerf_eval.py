@@ -1,0 +1,131 @@
+"""Measuring the NeRF branch: the step's diagnostics, the ceiling / floor references, the paper's novel-view
+protocol (nearest sources), on hand-made cases and the tiny synthetic rooms."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nerfdet_jax import config_utils
+from nerfdet_jax import eval_lib
+from nerfdet_jax import nerf_bounds
+from nerfdet_jax import objective
+from nerfdet_jax import train_lib
+from nerfdet_jax.data import builders
+from nerfdet_jax.data import pipeline
+from nerfdet_jax.data import synthetic
+from tests.helpers import look_at
+
+
+def test_nerf_diagnostics_closed_forms():
+  rgb = np.full((1, 4, 3), 0.5, np.float32)
+  target = rgb + np.array([0.1, -0.1, 0.1], np.float32)     # per-channel squared error 0.01 -> 20 dB
+  valid = np.array([[True, True, True, False]])
+  target_rgb = target.copy()
+  target_rgb[0, 3] = 0.0                                     # an invalid ray's error does not count
+  depth = np.array([[1.0, 2.0, 3.0, 9.0]], np.float32)
+  target_depth = np.array([[1.5, 0.0, 2.0, 1.0]], np.float32)  # ray 1 has no depth
+  alpha = np.linspace(0.0, 1.0, 101, dtype=np.float32).reshape(1, 101)
+  count = np.ones((1, 101), np.float32)
+  count[0, 90:] = 0                                          # alphas 0.90 .. 1.00 unseen
+  out = objective.nerf_diagnostics({
+      'nerf': {'rgb': rgb, 'target_rgb': target_rgb, 'valid': valid, 'depth': depth, 'target_depth': target_depth},
+      'alpha': alpha, 'count': count})
+  np.testing.assert_allclose(out['nerf_psnr'], 20.0, rtol=1e-4)
+  np.testing.assert_allclose(out['nerf_depth_mae'], (0.5 + 1.0) / 2, rtol=1e-6)
+  seen = alpha[0, :90]
+  np.testing.assert_allclose(out['alpha_mean'], seen.mean(), rtol=1e-5)
+  np.testing.assert_allclose(out['alpha_q50'], np.quantile(seen, 0.5), rtol=1e-5)
+  np.testing.assert_allclose(out['alpha_q95'], np.quantile(seen, 0.95), rtol=1e-5)
+  np.testing.assert_allclose(out['alpha_above_0.5'], np.mean(seen > 0.5), rtol=1e-6)
+  no_depth = objective.nerf_diagnostics({'nerf': {'rgb': rgb, 'target_rgb': target_rgb, 'valid': valid,
+                                                  'depth': depth, 'target_depth': np.zeros_like(depth)}})
+  assert np.isnan(no_depth['nerf_depth_mae']) and 'alpha_mean' not in no_depth
+
+
+def test_nearest_sources_by_position_and_direction():
+  eyes = [[0.0, 0, 1], [1.0, 0, 1], [0.5, 0, 1], [3.0, 0, 1], [0.2, 0.0, 1]]
+  looks = [[0, 5, 1], [0, 5, 1], [0.5, -5, 1], [3, 5, 1], [0.2, 5, 1]]
+  cam2world = np.stack([np.linalg.inv(look_at(e, t)) for e, t in zip(eyes, looks)])
+  # From frame 0: frame 4 (0.2 m, same direction), frame 1 (1 m), frame 3 (3 m), and frame 2 last: 0.5 m away
+  # but looking the other way (pi radians).
+  np.testing.assert_array_equal(pipeline.nearest_sources(cam2world, 0, 4), [4, 1, 3, 2])
+  np.testing.assert_array_equal(pipeline.nearest_sources(cam2world, 0, 6), [4, 1, 3, 2, 4, 1])
+  # Position only when the angle weighs nothing.
+  np.testing.assert_array_equal(pipeline.nearest_sources(cam2world, 0, 2, metres_per_radian=0.0), [4, 2])
+
+
+def _room_views(room, frames, size=(48, 64)):
+  intrinsics = synthetic.camera_intrinsics(size)
+  out = [synthetic.render_view(room, room.cam2world[f], intrinsics, size) for f in frames]
+  images = np.stack([o[0] for o in out])
+  depth = np.stack([o[1] for o in out])
+  world2cam = np.stack([np.linalg.inv(room.cam2world[f]) for f in frames]).astype(np.float32)
+  return images, depth, world2cam, np.broadcast_to(intrinsics, (len(frames), 3, 3)).astype(np.float32)
+
+
+def test_view_bounds_on_a_generated_room():
+  settings = synthetic.generator_settings({'synthetic': dict(
+      num_train_scenes=1, num_val_scenes=1, frames_per_scene=12, render_size=(48, 64), min_objects=3,
+      max_objects=5, seed=3)})
+  room = synthetic.generate_room(settings, 'val', 0)
+  images, depth, world2cam, intrinsics = _room_views(room, range(12))
+  kwargs = dict(near=0.2, far=8.0, n_samples=48, margin=4)
+  # The target among its own sources: its colour at its own surface is the pixel itself (a closed form).
+  own = nerf_bounds.view_bounds(images[5], depth[5], intrinsics[5], world2cam[5], images[5:6], world2cam[5:6],
+                                intrinsics[5:6], min_views=1, **kwargs)
+  assert own['true_depth_psnr'] > 60 and own['true_depth_seen'] == 1.0
+  # Held out from 11 other views: the true-depth colours beat the lowest-variance sample, which beats a blur.
+  sources = [f for f in range(12) if f != 5]
+  held = nerf_bounds.view_bounds(images[5], depth[5], intrinsics[5], world2cam[5], images[sources],
+                                 world2cam[sources], intrinsics[sources], **kwargs)
+  assert held['true_depth_psnr'] > held['constant_psnr'] + 5
+  assert held['min_variance_psnr'] > held['constant_psnr'] + 2
+  assert 0.5 < held['true_depth_seen'] <= 1.0
+  assert 0 < held['min_variance_depth_within_0.3m'] <= 1.0
+  # The constant floor by hand.
+  crop = images[5, 4:-4, 4:-4].astype(np.float64) / 255
+  mse = np.mean((crop - crop.reshape(-1, 3).mean(0)) ** 2)
+  np.testing.assert_allclose(held['constant_psnr'], -10 * np.log10(mse), rtol=1e-4)
+
+
+@pytest.fixture(scope='module')
+def tiny(tmp_path_factory):
+  root = tmp_path_factory.mktemp('nerf_eval')
+  config = config_utils.load_config('configs/synthetic.py:tiny', {
+      'data.root': str(root / 'rooms'), 'data.data_dir': str(root / 'tfds'), 'eval.nvs_novel_views': 2,
+      'eval.nvs_nearest_sources': 3})
+  builders.ensure_prepared(config.data, progress=False)
+  return config
+
+
+def test_novel_view_examples_use_the_nearest_frames(tiny):
+  scenes = list(pipeline.novel_view_examples(tiny, 'validation', 2, 3))
+  assert len(scenes) == tiny.data.synthetic.num_val_scenes
+  for examples in scenes:
+    assert len(examples) == 2
+    for example in examples:
+      assert example['images'].shape[0] == 3 and example['target_images'].shape[0] == 1
+      assert not np.any(np.all(np.isclose(example['world2cam'], example['target_world2cam'][0], atol=1e-6),
+                               axis=(1, 2))), 'the novel view is among its sources'
+
+
+def test_evaluate_novel_views_averages_per_scene(tiny, tmp_path):
+  model = train_lib.create_model(tiny)
+  variables = train_lib.init_variables(tiny, model)
+  render = eval_lib.make_render_fn(tiny, model)
+  results = eval_lib.evaluate_novel_views(tiny, model, variables, out_dir=str(tmp_path), render=render)
+  assert results['nvs_nearest_scenes'] == tiny.data.synthetic.num_val_scenes
+  # By hand: each view rendered alone, averaged per scene, then over scenes.
+  per_scene = []
+  for examples in pipeline.novel_view_examples(tiny, 'validation', 2, 3):
+    values = []
+    for example in examples:
+      batch = {k: jnp.asarray(np.asarray(v)[None]) for k, v in example.items() if k != 'scene_id'}
+      out = jax.device_get(render(variables, batch, 0))
+      margin = tiny.nerf.margin
+      gt = example['target_images'][0, margin:-margin, margin:-margin].astype(np.float32) / 255
+      values.append(-10 * np.log10(np.mean((np.clip(out['rgb'], 0, 1) - gt) ** 2)))
+    per_scene.append(np.mean(values))
+  np.testing.assert_allclose(results['nvs_nearest_psnr'], np.mean(per_scene), rtol=1e-4)
+  assert len(list(tmp_path.glob('nvs/*_novel1_view0.png'))) == tiny.data.synthetic.num_val_scenes

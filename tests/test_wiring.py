@@ -1,0 +1,276 @@
+"""Wiring of the whole model: each loss reaches the parameters it must (and not those it must not), values computed
+inside the model equal the public functions recomputed outside it, a perfect head scores perfectly through the
+evaluation path, and scenes batched together behave as scenes run alone."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from nerfdet_jax import config_utils
+from nerfdet_jax import eval_lib
+from nerfdet_jax import geometry
+from nerfdet_jax import lifting
+from nerfdet_jax import metrics
+from nerfdet_jax import objective
+from nerfdet_jax import targets as targets_lib
+from nerfdet_jax import train_lib
+from nerfdet_jax.data import builders
+from nerfdet_jax.data import pipeline
+from nerfdet_jax.models import gmlp as gmlp_lib
+
+DENSITY_ONLY = ('sigma_head',)                      # reached only through the density
+COLOUR_LAYERS = ('bottleneck', 'color_hidden', 'color_out')
+# The learning test: steps of NeRF-only training on one room, and the PSNR gain (dB) they must give at least.
+LEARNING_STEPS = 60
+LEARNING_MARGIN_DB = 2.0
+
+
+def _tiny(root, *variants, **overrides):
+  return config_utils.load_config('configs/synthetic.py:' + ','.join(('tiny',) + variants), {
+      'data.root': str(root / 'rooms'), 'data.data_dir': str(root / 'tfds'), **overrides})
+
+
+@pytest.fixture(scope='module')
+def root(tmp_path_factory):
+  root = tmp_path_factory.mktemp('wiring')
+  builders.ensure_prepared(_tiny(root).data, progress=False)
+  return root
+
+
+def _batch(config, num_scenes=1, train=True):
+  loader = pipeline.make_loader(config, 'train' if train else 'validation', train=train, batch_size=num_scenes,
+                                process_index=0, process_count=1)
+  batch = next(iter(loader))
+  return {k: jnp.asarray(v) for k, v in batch.items() if k != 'scene_id'}
+
+
+def _abs_sum(tree) -> float:
+  return float(sum(jnp.sum(jnp.abs(x)) for x in jax.tree.leaves(tree)))
+
+
+def test_each_loss_reaches_the_layers_it_must(root):
+  # The original's wiring: the detection loss trains the G-MLP through the opacity (the synthetic default stops
+  # that gradient; the next test covers it).
+  config = _tiny(root, **{'nerf.opacity_grad_scale': 1.0})
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config)
+  key = jax.random.key(1, impl=config.rng_impl)
+
+  def term_grads(names):
+    def loss(params):
+      outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                               rngs={'nerf': key}, mutable=['batch_stats'])
+      terms = objective.compute_losses(outputs, batch, config)
+      return sum(terms[n] for n in names)
+    return jax.jit(jax.grad(loss))(variables['params'])['gmlp']
+
+  photometric = term_grads(('photometric',))
+  detection = term_grads(('cls', 'centerness', 'bbox'))
+  for name in DENSITY_ONLY:
+    assert _abs_sum(photometric[name]) > 0, f'the photometric loss does not reach {name}'
+    assert _abs_sum(detection[name]) > 0, f'the detection loss does not reach {name} (through the opacity)'
+  for name in COLOUR_LAYERS:
+    assert _abs_sum(photometric[name]) > 0, name
+    assert _abs_sum(detection[name]) == 0, f'the detection loss reaches the colour layer {name}'
+
+
+def test_stopped_opacity_gradient_keeps_the_detector_off_the_gmlp(root):
+  config = _tiny(root, **{'nerf.opacity_grad_scale': 0.0, 'nerf.enabled': False})
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config)
+
+  def loss(params):
+    outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                             mutable=['batch_stats'])
+    return objective.compute_losses(outputs, batch, config)['total']
+
+  grads = jax.jit(jax.grad(loss))(variables['params'])
+  assert _abs_sum(grads['gmlp']) == 0 and _abs_sum(grads['mapping']) == 0
+  assert _abs_sum(grads['head']) > 0
+  # The opacity still gates the volume in the forward pass: a denser field changes the detector's outputs.
+  denser = jax.tree.map(lambda x: x, variables['params'])
+  denser['gmlp'] = dict(denser['gmlp'], sigma_head={'kernel': denser['gmlp']['sigma_head']['kernel'],
+                                                    'bias': denser['gmlp']['sigma_head']['bias'] + 2.0})
+  run = jax.jit(lambda p: model.apply({'params': p, 'batch_stats': variables['batch_stats']}, batch, train=False))
+  before, after = run(variables['params']), run(denser)
+  assert float(jnp.mean(after['alpha'])) > float(jnp.mean(before['alpha'])) + 0.05
+  assert float(jnp.max(jnp.abs(after['cls'][0] - before['cls'][0]))) > 1e-3
+
+
+def test_total_is_the_weighted_sum_of_its_terms(root):
+  weights = {'head.cls_weight': 0.7, 'head.centerness_weight': 1.3, 'head.bbox_weight': 2.0,
+             'nerf.photometric_weight': 0.4, 'nerf.depth_weight': 3.0}
+  config = _tiny(root, 'depth', **weights)
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config)
+  outputs, _ = jax.jit(lambda v, b: model.apply(v, b, train=True, rngs={'nerf': jax.random.key(2)},
+                                                mutable=['batch_stats']))(variables, batch)
+  terms = objective.compute_losses(outputs, batch, config)
+  want = (0.7 * terms['cls'] + 1.3 * terms['centerness'] + 2.0 * terms['bbox'] + 0.4 * terms['photometric']
+          + 3.0 * terms['depth'])
+  assert all(float(terms[k]) > 0 for k in ('cls', 'centerness', 'bbox', 'photometric', 'depth'))
+  np.testing.assert_allclose(float(terms['total']), float(want), rtol=1e-6)
+
+
+@pytest.mark.parametrize('variant', [{}, {'nerf.variance_scale': 50.0, 'nerf.alpha_spacing': True,
+                                          'nerf.density_activation': 'softplus', 'nerf.density_bias': -1.0}])
+def test_model_alpha_is_voxel_opacity_recomputed_outside(root, variant):
+  config = _tiny(root, **variant)
+  n, m = config.nerf, config.model
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config, train=False)
+  outputs, state = jax.jit(lambda v, b: model.apply(
+      v, b, train=False, render=False, capture_intermediates=lambda mdl, _: mdl.name == 'mapping'))(
+          variables, batch)
+  mapped = state['intermediates']['mapping']['__call__'][0][0]
+  mlp = gmlp_lib.GeometryMLP(width=n.mlp_width, depth=n.mlp_depth, pe_freqs=n.pe_freqs, dir_freqs=n.dir_freqs,
+                             color_width=n.color_width, density_activation=n.density_activation,
+                             density_bias=n.density_bias)
+  density = lambda p, s: mlp.apply({'params': variables['params']['gmlp']}, p, s, None)[0]
+  points = geometry.voxel_points(batch['origin'][0], m.n_voxels, m.voxel_size)
+  spacing = float(np.mean(m.voxel_size)) if n.alpha_spacing else None
+  alpha, _ = jax.jit(lambda f: lifting.voxel_opacity(
+      density, points, batch['images'][0].astype(jnp.float32) / 255.0, f, batch['world2cam'][0],
+      batch['intrinsics'][0], m.feature_stride, variance_scale=n.variance_scale, spacing=spacing))(mapped)
+  # Float32 rounding of two differently fused programs; a replaced or mis-wired opacity differs by O(0.1).
+  np.testing.assert_allclose(np.asarray(outputs['alpha'][0]), np.asarray(alpha), rtol=1e-3, atol=1e-4)
+  seen = np.asarray(outputs['count'][0]) > 0
+  inside = (np.asarray(alpha) > 0) & (np.asarray(alpha) < 1)
+  assert np.any(inside & seen)
+
+
+def test_nerf_targets_come_from_the_held_out_views(root):
+  config = _tiny(root)
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config)
+  outputs, _ = jax.jit(lambda v, b: model.apply(v, b, train=True, rngs={'nerf': jax.random.key(5)},
+                                                mutable=['batch_stats']))(variables, batch)
+  rays = jax.device_get(outputs['nerf'])
+  view, pixels = rays['view'][0], rays['pixels'][0].astype(int)
+  margin = config.nerf.margin
+  height, width = config.data.image_size
+  assert np.all((view >= 0) & (view < batch['target_images'].shape[1]))
+  assert np.all((pixels[:, 0] >= margin) & (pixels[:, 0] < width - margin))
+  assert np.all((pixels[:, 1] >= margin) & (pixels[:, 1] < height - margin))
+  targets = np.asarray(batch['target_images'][0])
+  want = targets[view, pixels[:, 1], pixels[:, 0]].astype(np.float32) / 255.0
+  # Equal up to x / 255 computed as a multiply by 1 / 255 inside XLA (one ulp).
+  np.testing.assert_allclose(rays['target_rgb'][0], want, rtol=0, atol=1e-7)
+  # ... and not from the sources at the same pixels (the views differ).
+  sources = np.asarray(batch['images'][0])
+  from_source = sources[view % sources.shape[0], pixels[:, 1], pixels[:, 0]].astype(np.float32) / 255.0
+  assert np.mean(np.abs(from_source - want)) > 0.02
+
+
+def _perfect_outputs(config, origin, boxes, labels, box_mask):
+  """Head outputs that predict exactly the assigned targets: large logits at positives, exact face distances."""
+  m = config.model
+  points = targets_lib.level_points(origin, m.n_voxels, m.voxel_size, 3)
+  assigned = targets_lib.assign_targets(points, boxes, labels, box_mask, limit=config.head.limit,
+                                        topk=config.head.centerness_topk)
+  flat = jnp.concatenate([p.reshape(-1, 3) for p in points])
+  positive = assigned['labels'] >= 0
+  n_classes = config.head.n_classes
+  cls = jnp.where(positive[:, None] & (jnp.arange(n_classes) == assigned['labels'][:, None]), 12.0, -12.0)
+  ctr = jnp.where(positive, 4.0 + 4.0 * assigned['centerness'], -12.0)
+  corners = assigned['box_targets']
+  reg = jnp.stack([flat[:, 0] - corners[:, 0], corners[:, 3] - flat[:, 0], flat[:, 1] - corners[:, 1],
+                   corners[:, 4] - flat[:, 1], flat[:, 2] - corners[:, 2], corners[:, 5] - flat[:, 2]], -1)
+  reg = jnp.where(positive[:, None], reg, 0.1)
+  outputs, start = {'cls': [], 'ctr': [], 'reg': []}, 0
+  for p in points:
+    size = int(np.prod(p.shape[:3]))
+    outputs['cls'].append(cls[start:start + size].reshape(p.shape[:3] + (n_classes,)))
+    outputs['ctr'].append(ctr[start:start + size].reshape(p.shape[:3]))
+    outputs['reg'].append(reg[start:start + size].reshape(p.shape[:3] + (6,)))
+    start += size
+  return outputs, assigned
+
+
+def test_perfect_head_outputs_score_map_one_on_every_level(root):
+  # 16^3 voxels of 0.4 m (the coarsest level then has 4 locations per axis, enough for the level rule to pick
+  # it): a small, a middle and a room-sized box land on levels 0, 1 and 2.
+  config = _tiny(root, **{'model.n_voxels': (16, 16, 16)})
+  origin = jnp.asarray([0.0, 0.0, 1.0])
+  boxes = jnp.asarray([[-1.6, -1.6, 0.6, 0.9, 0.9, 0.9], [1.0, 1.0, 1.0, 3.0, 3.0, 3.0],
+                       [0.0, 0.0, 1.0, 5.6, 5.6, 5.6]], jnp.float32)
+  labels = jnp.asarray([2, 0, 4], jnp.int32)
+  mask = jnp.ones((3,), bool)
+  outputs, assigned = _perfect_outputs(config, origin, boxes, labels, mask)
+  assert sorted(np.asarray(assigned['level_of_box']).tolist()) == [0, 1, 2]
+  outputs['count'] = jnp.ones(tuple(config.model.n_voxels), jnp.float32)
+  dets = jax.device_get(jax.jit(lambda o: eval_lib.detect_scene(o, origin, config))(outputs))
+  keep = dets['valid'].astype(bool)
+  prediction = {k: dets[k][keep] for k in ('boxes', 'scores', 'labels')}
+  results = metrics.indoor_map([prediction], [{'boxes': np.asarray(boxes), 'labels': np.asarray(labels)}],
+                               iou_thresholds=(0.25, 0.5), class_names=tuple(config.data.class_names))
+  assert results['mAP_0.25'] == pytest.approx(1.0) and results['mAP_0.50'] == pytest.approx(1.0)
+
+
+def test_two_scenes_on_one_device_are_the_mean_of_each_alone(root):
+  config = _tiny(root, 'depth')
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  pair = _batch(config, num_scenes=2, train=False)
+  # Evaluation mode (running statistics, deterministic rays) so that a scene does not see its batch mates.
+  run = jax.jit(lambda v, b: model.apply(v, b, train=False, render=True))
+  terms_of = lambda b: objective.compute_losses(run(variables, b), b, config)
+  together = terms_of(pair)
+  alone = [terms_of(jax.tree.map(lambda x, s=s: x[s:s + 1], pair)) for s in range(2)]
+  for name in ('cls', 'centerness', 'bbox', 'photometric', 'depth', 'total'):
+    want = 0.5 * (float(alone[0][name]) + float(alone[1][name]))
+    np.testing.assert_allclose(float(together[name]), want, rtol=2e-5, err_msg=name)
+
+
+def test_nerf_only_training_raises_the_held_out_psnr(root):
+  """A short NeRF-only run on one room (fixed seeds) must render its held-out target view better than the
+  initialisation does: a change that cuts the rendering's gradient path fails here."""
+  config = _tiny(root, 'nerf_only')
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model, seed=0)
+  batch = _batch(config)
+  tx = optax.adam(3e-3)
+  params, batch_stats = variables['params'], variables['batch_stats']
+  opt_state = tx.init(params)
+
+  @jax.jit
+  def step(params, batch_stats, opt_state, key):
+    terms, grads, batch_stats = train_lib.loss_and_grads(config, model, params, batch_stats, batch, key)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), batch_stats, opt_state, terms
+
+  render = eval_lib.make_render_fn(config, model)
+  margin = config.nerf.margin
+  target = np.asarray(batch['target_images'][0, 0], np.float32)[margin:-margin, margin:-margin] / 255.0
+
+  def held_out_psnr(params, batch_stats):
+    out = jax.device_get(render({'params': params, 'batch_stats': batch_stats}, batch, 0))
+    return metrics.psnr(np.clip(out['rgb'], 0.0, 1.0), target)
+
+  before = held_out_psnr(params, batch_stats)
+  for index in range(LEARNING_STEPS):
+    params, batch_stats, opt_state, terms = step(params, batch_stats, opt_state,
+                                                 jax.random.key(index, impl=config.rng_impl))
+  after = held_out_psnr(params, batch_stats)
+  assert np.isfinite(float(terms['photometric']))
+  assert after >= before + LEARNING_MARGIN_DB, (before, after)
+
+
+def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root):
+  original = _tiny(root, 'nerf_original').nerf
+  assert (original.density_activation, original.density_bias, original.alpha_spacing, original.color_mode,
+          original.opacity_grad_scale, original.variance_scale, original.n_importance) == ('relu', 0.0, False, 'mlp',
+                                                                                           1.0, 1.0, 0)
+  scannet = config_utils.load_config('configs/scannet.py').nerf
+  assert (scannet.density_activation, scannet.color_mode, scannet.opacity_grad_scale) == ('relu', 'mlp', 1.0)
+  learns = config_utils.load_config('configs/scannet.py:nerf_learns').nerf
+  default = _tiny(root).nerf
+  for key in ('density_activation', 'density_bias', 'alpha_spacing', 'color_mode', 'opacity_grad_scale'):
+    assert learns[key] == default[key], key

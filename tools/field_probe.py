@@ -1,0 +1,127 @@
+"""Trains the shared field ALONE on a dataset's colour statistics: a minute-long probe of the NeRF branch's choices.
+
+  .venv/bin/python tools/field_probe.py [--config=configs/synthetic.py] [--steps=600] [--scenes=4]
+      [--config.nerf.color_mode=mlp] [--config.nerf.density_activation=relu] ...
+
+No backbone: the "features" are the source images average-pooled to the feature stride (3 channels), so the
+G-MLP sees [mean RGB, mean pooled RGB, exp(-k var) of both] and the PE of the point. The field (GeometryMLP with
+config.nerf's width, encodings, density activation / bias and colour mode) is trained with Adam (config.optim.lr)
+on the photometric loss of config.nerf.n_rays rays per training scene drawn as the training pipeline draws them, and
+every 100 steps renders the held-out view of the first --scenes evaluation scenes (all their sources) and prints
+one JSON line: training loss, PSNR, depth RMSE and delta < 1.25. It separates what the field's parametrisation can
+learn from the whole model's dynamics (backbone, detector): the README's "What the NeRF branch learns" quotes it.
+"""
+
+import json
+import os
+import time
+
+from absl import app
+from absl import flags
+import jax
+import jax.numpy as jnp
+from ml_collections import config_flags
+import numpy as np
+import optax
+
+from nerfdet_jax import config_utils
+from nerfdet_jax import metrics
+from nerfdet_jax import rendering
+from nerfdet_jax.data import pipeline
+from nerfdet_jax.models.gmlp import GeometryMLP
+
+_CONFIG = config_flags.DEFINE_config_file(
+    'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].',
+    lock_config=True)
+_STEPS = flags.DEFINE_integer('steps', 600, 'training steps (one scene each)')
+_SCENES = flags.DEFINE_integer('scenes', 4, 'evaluation scenes rendered every 100 steps')
+_SEED = flags.DEFINE_integer('seed', 0, 'initialisation and ray seed')
+
+
+def pooled(images01: jax.Array, stride: int) -> jax.Array:
+  """[V, H, W, 3] -> [V, H / s, W / s, 3] average pool (the probe's stand-in for the feature maps)."""
+  views, height, width, _ = images01.shape
+  return images01.reshape(views, height // stride, stride, width // stride, stride, 3).mean((2, 4))
+
+
+def main(argv):
+  del argv
+  config = _CONFIG.value
+  with config.unlocked():
+    config.data.worker_count = 0
+  n, stride = config.nerf, int(config.model.feature_stride)
+  mlp = GeometryMLP(width=n.mlp_width, depth=n.mlp_depth, pe_freqs=n.pe_freqs, dir_freqs=n.dir_freqs,
+                    color_width=n.color_width, density_activation=n.density_activation,
+                    density_bias=n.density_bias, color_mode=n.color_mode)
+  params = mlp.init(jax.random.key(_SEED.value), jnp.zeros((1, 3)), jnp.zeros((1, 12)), jnp.zeros((1, 3)))['params']
+  tx = optax.adam(config.optim.lr)
+  opt_state = tx.init(params)
+  field = lambda p: (lambda pts, stats, d: mlp.apply({'params': p}, pts, stats, jnp.broadcast_to(d, pts.shape)))
+  fine = lambda key, rays: (jnp.sort(jax.random.uniform(key, (rays, n.n_importance)), axis=-1)
+                            if n.n_importance > 0 else None)
+
+  @jax.jit
+  def step(params, opt_state, batch, key):
+    ray_key, sample_key, fine_key = jax.random.split(key, 3)
+    images = batch['images'].astype(jnp.float32) / 255.0
+    rays = rendering.draw_rays(ray_key, batch['target_images'], batch['target_intrinsics'],
+                               batch['target_world2cam'], n.n_rays, n.margin)
+    t = rendering.stratified_samples(sample_key, n.n_samples, n.near, n.far, batch_shape=(n.n_rays,))
+
+    def loss_fn(p):
+      out = rendering.render_rays(field(p), rays['origins'], rays['directions'], t, images,
+                                  pooled(images, stride), batch['world2cam'], batch['intrinsics'], stride,
+                                  n.min_views, n.min_observed_samples, variance_scale=n.variance_scale,
+                                  spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays))
+      loss = sum(
+          jnp.sum(out['valid'] * jnp.sum((out[key] - rays['rgb']) ** 2, -1)) / (jnp.sum(out['valid']) + 1e-6)
+          for key in ('rgb', 'coarse_rgb') if key in out)
+      return loss
+
+    loss, grads = jax.value_and_grad(loss_fn)(params)
+    updates, opt_state = tx.update(grads, opt_state, params)
+    return optax.apply_updates(params, updates), opt_state, loss
+
+  @jax.jit
+  def render(params, batch):
+    images = batch['images'].astype(jnp.float32) / 255.0
+    return rendering.render_image(
+        field(params), batch['target_intrinsics'][0], batch['target_world2cam'][0], config.data.image_size,
+        n.near, n.far, n.n_samples, images, pooled(images, stride), batch['world2cam'], batch['intrinsics'],
+        stride, n.render_chunk, margin=n.margin, min_views=n.min_views,
+        min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale, spacing=n.alpha_spacing,
+        n_importance=n.n_importance)
+
+  def evaluate(params, scenes):
+    values = []
+    for batch in scenes:
+      out = jax.device_get(render(params, batch))
+      crop = (slice(n.margin, -n.margin or None),) * 2
+      gt = np.asarray(batch['target_images'][0])[crop] / 255.0
+      depth = metrics.depth_metrics(np.asarray(out['depth']), np.asarray(batch['target_depth'][0])[crop])
+      values.append((metrics.psnr(np.clip(out['rgb'], 0, 1), gt), depth['rmse'], depth['delta_1_25']))
+    return [round(float(v), 3) for v in np.nanmean(values, axis=0)]
+
+  loader = pipeline.make_loader(config, config.data.train_split, train=True, batch_size=1, process_index=0,
+                                process_count=1)
+  val_loader = pipeline.make_loader(config, config.data.val_split, train=False, batch_size=1, process_index=0,
+                                    process_count=1)
+  scenes = []
+  for host_batch in val_loader:
+    scenes.append({k: jnp.asarray(v[0]) for k, v in host_batch.items() if k != 'scene_id'})
+    if len(scenes) == _SCENES.value:
+      break
+  start, losses = time.time(), []
+  for index in range(_STEPS.value):
+    batch = {k: jnp.asarray(v[0]) for k, v in next(loader).items() if k != 'scene_id'}
+    params, opt_state, loss = step(params, opt_state, batch, jax.random.key(_SEED.value * 100003 + index))
+    losses.append(float(loss))
+    if (index + 1) % 100 == 0 or index + 1 == _STEPS.value:
+      psnr, rmse, delta = evaluate(params, scenes)
+      print(json.dumps({'step': index + 1, 'loss': round(float(np.mean(losses[-50:])), 5), 'psnr': psnr,
+                        'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}),
+            flush=True)
+
+
+if __name__ == '__main__':
+  app.run(main)

@@ -1,0 +1,87 @@
+"""Curves of training runs against steps, from their metrics.jsonl: one PNG with a panel per quantity.
+
+  .venv/bin/python tools/plot_runs.py --out=docs/nerf_curves.png default=runs/a baseline=runs/b depth=runs/c
+      [--panels=train/nerf_psnr,train/nerf_depth_mae,val/nvs_psnr,val/mAP_0.25]
+
+Each positional argument is LABEL=RUN_DIR (several runs with the same label, e.g. seeds, are drawn in one colour).
+Needs matplotlib (`pip install -e '.[plots]'`).
+"""
+
+import json
+import os
+
+from absl import app
+from absl import flags
+
+_OUT = flags.DEFINE_string('out', None, 'PNG to write.', required=True)
+_PANELS = flags.DEFINE_list('panels', ['train/nerf_psnr', 'train/nerf_depth_mae', 'val/nvs_psnr',
+                                       'val/nvs_depth_rmse', 'val/mAP_0.25', 'val/mAP_0.50'],
+                            'metrics.jsonl keys, one panel each.')
+_SMOOTH = flags.DEFINE_integer('smooth', 5, 'moving average over this many logged points for train/ keys')
+
+TITLES = {'train/nerf_psnr': 'NeRF PSNR on the training rays (dB)',
+          'train/nerf_depth_mae': 'rendered depth error on the training rays (m)',
+          'val/nvs_psnr': 'novel views, validation rooms: PSNR (dB)',
+          'val/nvs_depth_rmse': 'novel views, validation rooms: depth RMSE (m)',
+          'val/mAP_0.25': 'validation mAP@0.25', 'val/mAP_0.50': 'validation mAP@0.50'}
+
+
+def read_series(run_dir: str, key: str) -> tuple[list[int], list[float]]:
+  """(steps, values) of one key in a run's metrics.jsonl (the last value logged at a step wins)."""
+  values: dict[int, float] = {}
+  with open(os.path.join(run_dir, 'metrics.jsonl')) as f:
+    for line in f:
+      record = json.loads(line)
+      if key in record and record[key] is not None:
+        values[int(record['step'])] = float(record[key])
+  steps = sorted(values)
+  return steps, [values[s] for s in steps]
+
+
+def _smooth(values: list[float], window: int) -> list[float]:
+  out = []
+  for i in range(len(values)):
+    part = values[max(0, i - window + 1):i + 1]
+    out.append(sum(part) / len(part))
+  return out
+
+
+def main(argv):
+  import matplotlib  # pylint: disable=import-outside-toplevel
+  matplotlib.use('Agg')
+  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  runs = [arg.split('=', 1) for arg in argv[1:]]
+  if not runs or any(len(r) != 2 for r in runs):
+    raise app.UsageError('Pass runs as LABEL=RUN_DIR.')
+  labels = list(dict.fromkeys(label for label, _ in runs))
+  colours = {label: f'C{i}' for i, label in enumerate(labels)}
+  panels = _PANELS.value
+  columns = 2
+  rows = (len(panels) + columns - 1) // columns
+  figure, axes = plt.subplots(rows, columns, figsize=(6 * columns, 3.2 * rows), squeeze=False)
+  for axis, key in zip(axes.flat, panels):
+    drawn = set()
+    for label, run_dir in runs:
+      steps, values = read_series(run_dir, key)
+      if not steps:
+        continue
+      if key.startswith('train/'):
+        values = _smooth(values, _SMOOTH.value)
+      axis.plot(steps, values, color=colours[label], marker=None if key.startswith('train/') else 'o',
+                label=label if label not in drawn else None, alpha=0.85)
+      drawn.add(label)
+    axis.set_title(TITLES.get(key, key), fontsize=10)
+    axis.set_xlabel('step')
+    axis.grid(alpha=0.3)
+    if drawn:
+      axis.legend(fontsize=8)
+  for axis in list(axes.flat)[len(panels):]:
+    axis.axis('off')
+  figure.tight_layout()
+  os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
+  figure.savefig(_OUT.value, dpi=90)
+  print(f'Wrote {_OUT.value}')
+
+
+if __name__ == '__main__':
+  app.run(main)
