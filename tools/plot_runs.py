@@ -23,6 +23,8 @@ TITLES = {'train/nerf_psnr': 'NeRF PSNR on the training rays (dB)',
           'train/nerf_depth_mae': 'rendered depth error on the training rays (m)',
           'val/nvs_psnr': 'novel views, validation rooms: PSNR (dB)',
           'val/nvs_depth_rmse': 'novel views, validation rooms: depth RMSE (m)',
+          'train/alpha_q50': 'median opacity of the observed voxels (training)',
+          'train/photometric': 'photometric loss (training)',
           'val/mAP_0.25': 'validation mAP@0.25', 'val/mAP_0.50': 'validation mAP@0.50'}
 
 
