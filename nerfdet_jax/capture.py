@@ -1,5 +1,5 @@
 """Custom captures: one folder of posed frames that belongs to no dataset, read, checked for the mistakes users
-make, and turned into one scene of the batch contract (DESIGN.md section 4) for `eval.py --scene=DIR`.
+make, and turned into one scene of the batch contract (docs/conventions.md, "The batch") for `eval.py --scene=DIR`.
 
 The folder holds one scene in the ScanNet posed-images layout:
 

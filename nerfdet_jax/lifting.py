@@ -213,7 +213,8 @@ def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, im
 
   No sigmoid and no temperature, as the original (which has no spacing: `spacing=None` means 1); gradients are
   not stopped, so the detection loss trains the G-MLP, the `mapping` and the backbone through alpha. The caller
-  multiplies alpha into the `lift_views` mean and zeroes the voxels no view sees (there the statistics are 0 and alpha is meaningless).
+  multiplies alpha into the `lift_views` mean and zeroes the voxels no view sees (there the statistics are 0 and
+  alpha is meaningless).
 
   Args:
     density_fn: pure function (points [N, 3], stats [N, 2 * (3 + Cf)]) -> sigma [N] >= 0, e.g.

@@ -1,6 +1,6 @@
 """Evaluation metrics, host side, plain numpy: indoor 3D detection mAP, PSNR, SSIM and depth errors.
 
-Detection follows the original's protocol (mmdetection3d `indoor_eval`, REFERENCE.md section 8): per class, VOC
+Detection follows the original's protocol (mmdetection3d `indoor_eval`, docs/conventions.md): per class, VOC
 all-point ("area") AP at IoU thresholds 0.25 and 0.5 with a strict `IoU > threshold`, greedy matching without
 fallback, and the result keys mmdetection3d users already parse (`chair_AP_0.25`, `mAP_0.50`, ...).
 
@@ -323,7 +323,7 @@ def ssim(pred, gt) -> float:
   channel averaged over its pixels and then over the channels. This equals dm_pix.ssim(pred, gt) and
   skimage.metrics.structural_similarity(pred, gt, channel_axis=-1, data_range=1, gaussian_weights=True, sigma=1.5,
   use_sample_covariance=False), whose reflected borders are cropped away before the mean. The original called
-  skimage with its defaults instead (uniform 7x7 window, sample covariance, no data_range: REFERENCE.md section 8);
+  skimage with its defaults instead (uniform 7x7 window, sample covariance, no data_range: docs/conventions.md);
   numbers from the two forms are not interchangeable.
 
   Args:

@@ -53,7 +53,7 @@ def set_cpu_devices(count: int) -> None:
 
 
 def make_mesh(devices=None) -> Mesh:
-  """A 1-D ('data',) mesh over all (global) devices. Built directly so its axis is Auto (DESIGN.md section 9)."""
+  """A 1-D ('data',) mesh over all (global) devices. Built directly so its axis is Auto (docs/conventions.md)."""
   devices = np.asarray(jax.devices() if devices is None else devices)
   return Mesh(devices.reshape(-1), (DATA_AXIS,))
 

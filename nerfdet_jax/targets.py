@@ -103,7 +103,7 @@ def _centerness(lows: Sequence[Array], highs: Sequence[Array]) -> Array:
 
 def assign_targets(points: Sequence[Array], boxes: Array, labels: Array, box_mask: Array, *, limit: int = 27,
                    topk: int = 18) -> dict[str, Array]:
-  """Head targets of ONE scene (the original's `get_targets`, REFERENCE.md section 6 steps 1-5).
+  """Head targets of ONE scene (the original's `get_targets`, docs/conventions.md).
 
   1. Face distances of every (location, box) pair; a location is inside a box when all six are > 0.
   2. Each box picks one level from its inside-location counts c_l: the first level l with c_l < `limit`, minus

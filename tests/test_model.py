@@ -1,5 +1,6 @@
 """The whole model: a forward and backward pass at the tiny config with all three detection levels and the NeRF
-branch on, and the R50 parameter count against the original's layer list (REFERENCE.md sections 1, 4, 6)."""
+branch on, and the R50 parameter count against the original's layer list
+(docs/conventions.md)."""
 
 import jax
 import jax.numpy as jnp
@@ -79,7 +80,7 @@ def _linear(cin, cout):
 
 def original_r50_parameter_count(n_classes=18) -> dict[str, int]:
   """The original's trainable + frozen parameters (no buffers) of the modules the forward pass uses, from the layer
-  lists of REFERENCE.md (ResNet-50 without fc, FPN laterals + the P2 output conv, mapping, G-MLP / C-MLP,
+  lists of docs/conventions.md (ResNet-50 without fc, FPN laterals + the P2 output conv, mapping, G-MLP / C-MLP,
   FastIndoorImVoxelNeck(256 -> 128), ImVoxelHead). The original also instantiates unused modules (FPN P3-P5 output
   convs, cov, mean_mapping, ...), which are not created here."""
   # ResNet-50: stem + 16 bottlenecks (torchvision layout), BN weight + bias.

@@ -21,7 +21,7 @@ def _count(tree):
 
 
 def _param_count_from_layer_list(c, o):
-  """REFERENCE.md section 1: conv weights (no bias) + BN (gamma, beta) of FastIndoorImVoxelNeck(c, o, [1, 1, 1])."""
+  """docs/conventions.md: conv weights (no bias) + BN (gamma, beta) of FastIndoorImVoxelNeck(c, o, [1, 1, 1])."""
   conv = lambda cin, cout, k: cin * cout * k ** 3
   bn = lambda ch: 2 * ch
 
@@ -80,7 +80,7 @@ def _np_conv_transpose_2x(x, kernel):
 
 
 class _NumpyNeck:
-  """The neck written out by hand from REFERENCE.md section 1, with PyTorch BatchNorm3d semantics."""
+  """The neck written out by hand from docs/conventions.md, with PyTorch BatchNorm3d semantics."""
 
   def __init__(self, params, stats, train):
     self.params, self.stats, self.train = params, stats, train

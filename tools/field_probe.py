@@ -25,6 +25,7 @@ import numpy as np
 import optax
 
 from nerfdet_jax import config_utils
+from nerfdet_jax import losses
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
 from nerfdet_jax.data import pipeline
@@ -73,10 +74,8 @@ def main(argv):
                                   pooled(images, stride), batch['world2cam'], batch['intrinsics'], stride,
                                   n.min_views, n.min_observed_samples, variance_scale=n.variance_scale,
                                   spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays))
-      loss = sum(
-          jnp.sum(out['valid'] * jnp.sum((out[key] - rays['rgb']) ** 2, -1)) / (jnp.sum(out['valid']) + 1e-6)
-          for key in ('rgb', 'coarse_rgb') if key in out)
-      return loss
+      return sum(losses.photometric_loss(out[key], rays['rgb'], out['valid'])
+                 for key in ('rgb', 'coarse_rgb') if key in out)
 
     loss, grads = jax.value_and_grad(loss_fn)(params)
     updates, opt_state = tx.update(grads, opt_state, params)
@@ -111,14 +110,14 @@ def main(argv):
     scenes.append({k: jnp.asarray(v[0]) for k, v in host_batch.items() if k != 'scene_id'})
     if len(scenes) == _SCENES.value:
       break
-  start, losses = time.time(), []
+  start, history = time.time(), []
   for index in range(_STEPS.value):
     batch = {k: jnp.asarray(v[0]) for k, v in next(loader).items() if k != 'scene_id'}
     params, opt_state, loss = step(params, opt_state, batch, jax.random.key(_SEED.value * 100003 + index))
-    losses.append(float(loss))
+    history.append(float(loss))
     if (index + 1) % 100 == 0 or index + 1 == _STEPS.value:
       psnr, rmse, delta = evaluate(params, scenes)
-      print(json.dumps({'step': index + 1, 'loss': round(float(np.mean(losses[-50:])), 5), 'psnr': psnr,
+      print(json.dumps({'step': index + 1, 'loss': round(float(np.mean(history[-50:])), 5), 'psnr': psnr,
                         'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}),
             flush=True)
 

@@ -1,6 +1,6 @@
-"""The grain pipeline: prepared scenes -> fixed-shape host batches (the batch contract of DESIGN.md section 4).
+"""The grain pipeline: prepared scenes -> fixed-shape host batches (the batch contract, docs/conventions.md).
 
-Per scene: draw the views (REFERENCE.md section 2, with a fixed number of sources), decode only those frames,
+Per scene: draw the views (as the original, with a fixed number of sources), decode only those frames,
 keep-ratio resize (bilinear) and zero-pad to config.data.image_size with the intrinsics scaled to match, shift
 the grid origin at random in training, pad the boxes to max_boxes. A host batch stacks S scenes:
 

@@ -1,4 +1,4 @@
-"""Reader of the ScanNet posed-images layout (DESIGN.md section 8), for ScanNet and the synthetic rooms alike.
+"""Reader of the ScanNet posed-images layout (docs/conventions.md), for ScanNet and the synthetic rooms alike.
 
   <root>/posed_images/<scene>/NNNNN.jpg   colour frame
   <root>/posed_images/<scene>/NNNNN.txt   4x4 camera -> world pose (raw scan frame, OpenCV camera axes)

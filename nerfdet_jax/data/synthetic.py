@@ -16,7 +16,7 @@ Frames follow the conventions of `nerfdet_jax.geometry`: OpenCV camera axes, pix
 cam2world poses, intrinsics at the rendered resolution (ScanNet-like: 577 px focal length at 640 x 480, scaled).
 Everything is deterministic per (settings.seed, split, scene index).
 
-The written layout is DESIGN.md section 8 (so `data/scannet.py` reads it):
+The written layout is docs/conventions.md, "The scene layout on disk" (so `data/scannet.py` reads it):
   <root>/posed_images/<scene>/NNNNN.jpg, NNNNN.png (uint16 depth, mm), NNNNN.txt (cam2world), intrinsic.txt
   <root>/scannet_instance_data/<scene>_aligned_bbox.npy (K x 7: centre, size, NYU40 id), <scene>_axis_align_matrix.npy
   <root>/meta_data/scannetv2_train.txt, scannetv2_val.txt

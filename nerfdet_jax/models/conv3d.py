@@ -6,7 +6,7 @@ function (tests/test_conv3d.py checks values and gradients against a naive loop)
 
   'xla'     lax.conv_general_dilated in 3D.
   'slices'  a sum over the kernel's k depth (z) slices of 2D convolutions over (x, y), with z folded into the batch:
-            XLA:CPU's 3D convolution is far slower than its 2D one (DESIGN.md section 9).
+            XLA:CPU's 3D convolution is far slower than its 2D one (docs/conventions.md).
   'stack2d' the k depth-shifted copies of the input concatenated on channels, then one 2D convolution with k * Cin
             input channels (one larger 2D convolution instead of k smaller ones; k times the input memory).
   'im2col'  all k^3 shifted copies gathered into patches [.., k^3 * Cin], then one matmul (k^3 times the input memory).

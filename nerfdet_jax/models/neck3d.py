@@ -1,7 +1,7 @@
 """The 3D neck (ImVoxelNet's FastIndoorImVoxelNeck, used unchanged by NeRF-Det): a small 3D ResNet encoder-decoder
 that turns the [S, X, Y, Z, C] voxel volume into three levels at voxel strides 1, 2, 4.
 
-Wiring (REFERENCE.md section 1), C = input channels, O = out_channels:
+Wiring (docs/conventions.md, "What the original does"), C = input channels, O = out_channels:
   d0 = down_layer_0(x)   BasicBlock3dV2 C -> C, stride 1                    [S, X, Y, Z, C]
   d1 = down_layer_1(d0)  BasicBlock3dV2 C -> 2C, stride 2                   [S, X/2, Y/2, Z/2, 2C]
   d2 = down_layer_2(d1)  BasicBlock3dV2 2C -> 4C, stride 2                  [S, X/4, Y/4, Z/4, 4C]

@@ -2,7 +2,7 @@
 branch that trains the same G-MLP by rendering held-out views.
 
 One call handles the scenes of one device, stacked on a leading axis S (usually 1, as the original's one scene per
-GPU). Shapes follow the batch contract of DESIGN.md section 4.
+GPU). Shapes follow the batch contract of docs/conventions.md, "The batch".
 """
 
 from typing import Any
@@ -65,7 +65,7 @@ class NeRFDet(nn.Module):
     """Runs the detector (and, in training, the NeRF branch).
 
     Args:
-      batch: the device batch (DESIGN.md section 4) with a leading scene axis S. `scene_id` must be removed.
+      batch: the device batch (docs/conventions.md) with a leading scene axis S. `scene_id` must be removed.
       train: training mode (3D-neck BatchNorm batch statistics; random rays and stratified samples).
       render: run the NeRF branch; defaults to `train and config.nerf.enabled`. Needs the 'nerf' rng when train.
       return_fields: also return 'fields': the G-MLP as a pure `field_fn(points [S, 3], stats [S, F],
@@ -78,8 +78,8 @@ class NeRFDet(nn.Module):
       (reg = positive face distances in metres), 'count' [S, X, Y, Z] views that see each voxel, 'alpha'
       [S, X, Y, Z] opacity (ones when the opacity is off) and, when rendering, 'nerf': dict of per-ray arrays
       [S, R, ...]: rgb, depth, valid (the ray mask), target_rgb, target_depth (0 where unknown), opacity (sum of
-      the weights), view and pixels (u, v) of the target pixel, and coarse_rgb with config.nerf.n_importance. Without the detector (config.model.detector
-      False) there are no 'cls' / 'ctr' / 'reg'.
+      the weights), view and pixels (u, v) of the target pixel, and coarse_rgb with config.nerf.n_importance.
+      Without the detector (config.model.detector False) there are no 'cls' / 'ctr' / 'reg'.
     """
     cfg = self.config
     m, n = cfg.model, cfg.nerf
