@@ -103,8 +103,8 @@ def main(argv):
   variables = jax.device_put(restored, sharding.replicated(mesh))
   out_dir = _OUT.value or os.path.join(workdir, f'eval_{step}')
   visualize = config.eval.visualize if _VISUALIZE.value is None else _VISUALIZE.value
-  results, _ = eval_lib.evaluate(config, model, variables, mesh, split=_SPLIT.value, max_scenes=_MAX_SCENES.value,
-                                 out_dir=out_dir, nvs=nvs, step=step, visualize=visualize)
+  results, _ = eval_lib.Evaluator(config, model, mesh)(variables, split=_SPLIT.value, max_scenes=_MAX_SCENES.value,
+                                                       out_dir=out_dir, nvs=nvs, step=step, visualize=visualize)
   print(metrics.format_ap_table(results, tuple(config.data.class_names), tuple(config.eval.iou_thresholds)))
   if 'nvs_psnr' in results:
     print('NVS: ' + ', '.join(f'{k[4:]}={v:.4f}' for k, v in results.items() if k.startswith('nvs_')))

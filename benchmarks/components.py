@@ -23,6 +23,7 @@ memory_analysis(), XLA's flop count, the peak RSS of the runs and the load avera
 """
 
 import argparse
+import functools
 import os
 import sys
 import time
@@ -82,15 +83,12 @@ def _scene(config, seed=0):
 
 
 def _gmlp(config):
-  n = config.nerf
-  return gmlp_lib.GeometryMLP(width=n.mlp_width, depth=n.mlp_depth, pe_freqs=n.pe_freqs, dir_freqs=n.dir_freqs,
-                              color_width=n.color_width)
+  return gmlp_lib.from_config(config.nerf)
 
 
 def _gmlp_params(config):
-  stats = jnp.zeros((1, nerfdet.stats_dim(config)))
-  return jax.jit(lambda k: _gmlp(config).init(k, jnp.zeros((1, 3)), stats, jnp.zeros((1, 3))))(
-      jax.random.key(0))['params']
+  return jax.jit(lambda k: gmlp_lib.init_params(_gmlp(config), k, nerfdet.stats_dim(config), True))(
+      jax.random.key(0))
 
 
 def _source_views(config, scene, rng):
@@ -163,7 +161,7 @@ def opacity_case(config, rng):
   cotangent = _random(rng, tuple(m.n_voxels))
 
   def forward(params, mapped, rgb01, world2cam, intrinsics, points):
-    density = lambda p, st: gmlp.apply({'params': params}, p, st, None)[0]
+    density = functools.partial(gmlp_lib.density_fn, gmlp, params)
     return lifting.voxel_opacity(density, points, rgb01, mapped, world2cam, intrinsics, s['stride'],
                                  remat=m.lift_remat)[0]
 
@@ -194,7 +192,7 @@ def nerf_case(config, rng):
                                targets['target_world2cam'], n.n_rays, n.margin, depth)
     t = jax.vmap(lambda k: rendering.stratified_samples(k, n.n_samples, n.near, n.far))(
         jax.random.split(sample_key, n.n_rays))
-    field = lambda p, st, d: gmlp.apply({'params': params}, p, st, jnp.broadcast_to(d, p.shape))
+    field = functools.partial(gmlp_lib.field_fn, gmlp, params)
     out = rendering.render_rays(field, rays['origins'], rays['directions'], t, rgb01, mapped, world2cam,
                                 intrinsics, s['stride'], min_views=n.min_views,
                                 min_observed_samples=n.min_observed_samples, remat=config.model.lift_remat)

@@ -73,6 +73,9 @@ def base_config() -> ml_collections.ConfigDict:
                                         # function up to float rounding; tests/test_conv3d.py)
   m.lift_remat = True                   # jax.checkpoint on the per-view lifting body
   m.use_opacity = True                  # G-MLP opacity weighting of the volume (off in the baseline)
+  m.opacity_mode = 'gate'               # how the opacity reaches the detector: 'gate' (the original: the neck reads
+                                        # alpha * V) or 'concat' (it reads [V, alpha * V, alpha], 2C + 1 channels:
+                                        # the ungated features stay, the gated ones and the opacity are added)
   m.detector = True                     # False (variant nerf_only): no 3D neck, head or detection loss; the G-MLP
                                         # and the 2D network learn from the rendering loss alone
 

@@ -2,6 +2,7 @@
 novel-view synthesis and depth metrics of the NeRF branch on the held-out target views, the pictures of a scene
 (views with boxes, top view, PLY; `scene_pictures`), and detection on a custom capture folder (`run_capture`)."""
 
+import functools
 import json
 import os
 from typing import Any
@@ -23,6 +24,7 @@ from nerfdet_jax import sharding
 from nerfdet_jax import targets
 from nerfdet_jax import visualize as vis
 from nerfdet_jax.data import pipeline
+from nerfdet_jax.models import gmlp as gmlp_lib
 
 
 NVS_PROTOCOLS = ('heldout', 'nearest')
@@ -48,12 +50,8 @@ def make_predict_fn(config: ml_collections.ConfigDict, model, mesh):
 
   def per_device(variables, batch):
     outputs = model.apply(variables, batch, train=False, render=False)
-    per_scene = []
-    for s in range(batch['images'].shape[0]):
-      scene_out = {k: ([x[s] for x in v] if isinstance(v, list) else v[s]) for k, v in outputs.items()
-                   if k in ('cls', 'ctr', 'reg', 'count')}
-      per_scene.append(detect_scene(scene_out, batch['origin'][s], config))
-    return jax.tree.map(lambda *xs: jnp.stack(xs), *per_scene)
+    heads = {k: outputs[k] for k in ('cls', 'ctr', 'reg', 'count')}
+    return jax.vmap(lambda scene_out, origin: detect_scene(scene_out, origin, config))(heads, batch['origin'])
 
   mapped = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(axis)), out_specs=P(axis), check_vma=False)
   return jax.jit(mapped)
@@ -85,98 +83,116 @@ def _gather_host(array: np.ndarray) -> np.ndarray:
   return array
 
 
-def evaluate(config: ml_collections.ConfigDict, model, variables: dict, mesh, *, split: str | None = None,
-             max_scenes: int = -1, out_dir: str | None = None, nvs: bool = False, logger=None,
-             step: int | None = None, visualize: int = 0) -> tuple[dict[str, Any], list[dict]]:
-  """Detection mAP (and NVS metrics when `nvs`) over the evaluation split.
+class Evaluator:
+  """The compiled evaluation programs of one run: built once (by the training loop or eval.py), called at every
+  evaluation. `predict` (detections, data-parallel over `mesh`) and `render` (one held-out view of one scene) are
+  jitted functions whose compiled programs jax keeps with them, so a second evaluation with parameters of the same
+  shapes compiles nothing (tests/test_nerf_eval.py counts the backend compilations)."""
 
-  Returns (results, predictions): results holds the indoor_map keys (`mAP_0.25`, `<class>_AP_0.25`, ...);
-  predictions is one dict per scene (scene_id, boxes [K, 6], scores [K], labels [K]) with only valid detections.
-  When out_dir is given (process 0), writes results.json and predictions.json there, the pictures of the first
-  `visualize` scenes of process 0 into out_dir/visualize (`scene_pictures`) and, with `nvs`, the rendered views
-  into out_dir/nvs. With a `logger` (train_lib.MetricLogger) and a `step`, the box overlay of the first scene is
-  logged as the image 'val/boxes' at that step.
-  """
-  split = split or config.data.val_split
-  if config.eval.nvs_protocol not in NVS_PROTOCOLS:
-    raise ValueError(f'config.eval.nvs_protocol must be one of {NVS_PROTOCOLS}, got {config.eval.nvs_protocol!r}.')
-  detector = bool(config.model.detector)
-  nvs = nvs or not detector             # a NeRF-only model is evaluated by its novel views alone
-  if nvs and not config.nerf.enabled:
-    if not detector:
+  def __init__(self, config: ml_collections.ConfigDict, model, mesh):
+    if config.eval.nvs_protocol not in NVS_PROTOCOLS:
+      raise ValueError(f'config.eval.nvs_protocol must be one of {NVS_PROTOCOLS}, got {config.eval.nvs_protocol!r}.')
+    self.config, self.model, self.mesh = config, model, mesh
+    self.detector = bool(config.model.detector)
+    if not self.detector and not config.nerf.enabled:
       raise ValueError('The model has neither a detector nor a NeRF branch: nothing to evaluate.')
-    logging.info('No NeRF branch (config.nerf.enabled=False): novel views are not rendered.')
-    nvs = False
-  predict = make_predict_fn(config, model, mesh) if detector else None
-  render = make_render_fn(config, model) if nvs else None
-  loader = pipeline.make_loader(config, split, train=False)
-  class_names = tuple(config.data.class_names)
-  predictions, ground_truths, nvs_records = [], [], []
-  num_evaluated = 0
-  pictured, overlay_logged = 0, logger is None or step is None or not detector
-  for host_batch in loader:
-    batch = sharding.device_batch(host_batch, mesh)
-    dets = _to_host(predict(variables, batch)) if detector else None
-    if detector and jax.process_index() == 0 and (pictured < visualize or not overlay_logged):
-      # Pictures of process 0's own scenes, which come first in the detections gathered in process order.
-      for s in range(host_batch['images'].shape[0]):
-        if not host_batch['scene_valid'][s] or (pictured >= visualize and overlay_logged):
+    self.predict = make_predict_fn(config, model, mesh) if self.detector else None
+    self.render = make_render_fn(config, model) if config.nerf.enabled else None
+
+  def __call__(self, variables: dict, *, split: str | None = None, max_scenes: int = -1, out_dir: str | None = None,
+               nvs: bool = False, logger=None, step: int | None = None,
+               visualize: int = 0) -> tuple[dict[str, Any], list[dict]]:
+    """Detection mAP (and NVS metrics when `nvs`) over the evaluation split.
+
+    Returns (results, predictions): results holds the indoor_map keys (`mAP_0.25`, `<class>_AP_0.25`, ...);
+    predictions is one dict per scene (scene_id, boxes [K, 6], scores [K], labels [K]) with only valid
+    detections. When out_dir is given (process 0), writes results.json and predictions.json there, the pictures of
+    the first `visualize` scenes of process 0 into out_dir/visualize (`scene_pictures`) and, with `nvs`, the
+    rendered views into out_dir/nvs. With a `logger` (train_lib.MetricLogger) and a `step`, the box overlay of the
+    first scene is logged as the image 'val/boxes' at that step. A NeRF-only model is evaluated by its novel views.
+    """
+    config, detector = self.config, self.detector
+    split = split or config.data.val_split
+    nvs = nvs or not detector
+    if nvs and not config.nerf.enabled:
+      logging.info('No NeRF branch (config.nerf.enabled=False): novel views are not rendered.')
+      nvs = False
+    predict, render = self.predict, self.render
+    loader = pipeline.make_loader(config, split, train=False)
+    class_names = tuple(config.data.class_names)
+    predictions, ground_truths, nvs_records = [], [], []
+    num_evaluated = 0
+    pictured, overlay_logged = 0, logger is None or step is None or not detector
+    for host_batch in loader:
+      batch = sharding.device_batch(host_batch, self.mesh)
+      dets = _to_host(predict(variables, batch)) if detector else None
+      if detector and jax.process_index() == 0 and (pictured < visualize or not overlay_logged):
+        # Pictures of process 0's own scenes, which come first in the detections gathered in process order.
+        for s in range(host_batch['images'].shape[0]):
+          if not host_batch['scene_valid'][s] or (pictured >= visualize and overlay_logged):
+            continue
+          scene = {k: v[s] for k, v in host_batch.items()}
+          keep = np.asarray(dets['valid'][s], bool)
+          prediction = {k: np.asarray(dets[k][s])[keep] for k in ('boxes', 'scores', 'labels')}
+          mask = np.asarray(scene['box_mask'], bool)
+          gt_boxes, gt_labels = scene['boxes'][mask], scene['labels'][mask]
+          if not overlay_logged:
+            pictures = view_pictures(config, scene, prediction, gt_boxes)
+            if pictures:
+              logger.image('val/boxes', np.concatenate(_with_gaps(pictures), axis=1), step)
+            overlay_logged = True
+          if pictured < visualize and out_dir:
+            scene_pictures(config, scene, prediction, gt_boxes, gt_labels, os.path.join(out_dir, 'visualize'))
+            pictured += 1
+      scene_ids = _gather_strings(host_batch['scene_id'])
+      scene_valid = _gather_host(host_batch['scene_valid'])
+      gt_boxes, gt_labels = _gather_host(host_batch['boxes']), _gather_host(host_batch['labels'])
+      gt_mask = _gather_host(host_batch['box_mask'])
+      for s in range(len(scene_ids)):
+        if not scene_valid[s]:
           continue
-        scene = {k: v[s] for k, v in host_batch.items()}
+        num_evaluated += 1
+        if not detector:
+          continue
         keep = np.asarray(dets['valid'][s], bool)
-        prediction = {k: np.asarray(dets[k][s])[keep] for k in ('boxes', 'scores', 'labels')}
-        mask = np.asarray(scene['box_mask'], bool)
-        gt_boxes, gt_labels = scene['boxes'][mask], scene['labels'][mask]
-        if not overlay_logged:
-          pictures = view_pictures(config, scene, prediction, gt_boxes)
-          if pictures:
-            logger.image('val/boxes', np.concatenate(_with_gaps(pictures), axis=1), step)
-          overlay_logged = True
-        if pictured < visualize and out_dir:
-          scene_pictures(config, scene, prediction, gt_boxes, gt_labels, os.path.join(out_dir, 'visualize'))
-          pictured += 1
-    scene_ids = _gather_strings(host_batch['scene_id'])
-    scene_valid = _gather_host(host_batch['scene_valid'])
-    gt_boxes, gt_labels = _gather_host(host_batch['boxes']), _gather_host(host_batch['labels'])
-    gt_mask = _gather_host(host_batch['box_mask'])
-    for s in range(len(scene_ids)):
-      if not scene_valid[s]:
-        continue
-      num_evaluated += 1
-      if not detector:
-        continue
-      keep = np.asarray(dets['valid'][s], bool)
-      predictions.append({'scene_id': str(scene_ids[s]), 'boxes': np.asarray(dets['boxes'][s])[keep],
-                          'scores': np.asarray(dets['scores'][s])[keep],
-                          'labels': np.asarray(dets['labels'][s])[keep]})
-      mask = np.asarray(gt_mask[s], bool)
-      ground_truths.append({'boxes': np.asarray(gt_boxes[s])[mask], 'labels': np.asarray(gt_labels[s])[mask]})
-    if nvs:
-      nvs_records.extend(render_novel_views(config, model, variables, host_batch, out_dir, render=render))
-    if 0 < max_scenes <= num_evaluated:
-      predictions, ground_truths = predictions[:max_scenes], ground_truths[:max_scenes]
-      num_evaluated = max_scenes
-      break
-  results: dict[str, Any] = {}
-  if detector:
-    results = metrics.indoor_map(predictions, ground_truths, iou_thresholds=tuple(config.eval.iou_thresholds),
-                                 class_names=class_names)
-    results = {k: float(v) for k, v in results.items()}
-  results['num_scenes'] = num_evaluated
-  if nvs_records:
-    for key in nvs_records[0]:
-      if key != 'scene_id':
-        results[f'nvs_{key}'] = float(np.nanmean([r.get(key, np.nan) for r in nvs_records]))
-  if nvs and config.eval.nvs_protocol == 'nearest':
-    results.update(evaluate_novel_views(config, model, variables, split=split, max_scenes=max_scenes,
-                                        out_dir=out_dir, render=render))
-  if step is not None:
-    results['step'] = int(step)
-  if out_dir and jax.process_index() == 0:
-    write_results(out_dir, results, predictions, class_names)
-  if detector:
-    logging.info('\n%s', metrics.format_ap_table(results, class_names, tuple(config.eval.iou_thresholds)))
-  return results, predictions
+        predictions.append({'scene_id': str(scene_ids[s]), 'boxes': np.asarray(dets['boxes'][s])[keep],
+                            'scores': np.asarray(dets['scores'][s])[keep],
+                            'labels': np.asarray(dets['labels'][s])[keep]})
+        mask = np.asarray(gt_mask[s], bool)
+        ground_truths.append({'boxes': np.asarray(gt_boxes[s])[mask], 'labels': np.asarray(gt_labels[s])[mask]})
+      if nvs:
+        nvs_records.extend(render_novel_views(config, self.model, variables, host_batch, out_dir, render=render))
+      if 0 < max_scenes <= num_evaluated:
+        predictions, ground_truths = predictions[:max_scenes], ground_truths[:max_scenes]
+        num_evaluated = max_scenes
+        break
+    results: dict[str, Any] = {}
+    if detector:
+      results = metrics.indoor_map(predictions, ground_truths, iou_thresholds=tuple(config.eval.iou_thresholds),
+                                   class_names=class_names)
+      results = {k: float(v) for k, v in results.items()}
+    results['num_scenes'] = num_evaluated
+    if nvs_records:
+      for key in nvs_records[0]:
+        if key != 'scene_id':
+          results[f'nvs_{key}'] = float(np.nanmean([r.get(key, np.nan) for r in nvs_records]))
+    if nvs and config.eval.nvs_protocol == 'nearest':
+      results.update(evaluate_novel_views(config, self.model, variables, split=split, max_scenes=max_scenes,
+                                          out_dir=out_dir, render=render))
+    if step is not None:
+      results['step'] = int(step)
+    if out_dir and jax.process_index() == 0:
+      write_results(out_dir, results, predictions, class_names)
+    if detector:
+      logging.info('\n%s', metrics.format_ap_table(results, class_names, tuple(config.eval.iou_thresholds)))
+    return results, predictions
+
+
+def evaluate(config: ml_collections.ConfigDict, model, variables: dict, mesh, **kwargs
+             ) -> tuple[dict[str, Any], list[dict]]:
+  """One evaluation with programs compiled for it alone (`Evaluator(config, model, mesh)(variables, **kwargs)`);
+  code that evaluates more than once keeps an `Evaluator`."""
+  return Evaluator(config, model, mesh)(variables, **kwargs)
 
 
 def prediction_record(prediction: dict, class_names: tuple[str, ...]) -> dict:
@@ -207,14 +223,16 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
   renders one held-out target view of ONE scene (batch with a leading axis of 1) with deterministic samples,
   in chunks of config.nerf.render_chunk rays."""
   n = config.nerf
+  gmlp = gmlp_lib.from_config(n)
 
   def render(variables, batch, target_index):
     outputs = model.apply(variables, batch, train=False, render=False, return_fields=True)
     fields = outputs['fields']
+    field_fn = functools.partial(gmlp_lib.field_fn, gmlp, fields['gmlp'])
     intr = batch['target_intrinsics'][0, target_index].astype(jnp.float32)
     w2c = batch['target_world2cam'][0, target_index].astype(jnp.float32)
     return rendering.render_image(
-        fields['field_fn'], intr, w2c, batch['target_images'].shape[2:4], n.near, n.far, n.n_samples,
+        field_fn, intr, w2c, batch['target_images'].shape[2:4], n.near, n.far, n.n_samples,
         fields['images'][0], fields['features'][0], fields['world2cam'][0], fields['intrinsics'][0],
         config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale, spacing=n.alpha_spacing,

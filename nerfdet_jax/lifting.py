@@ -218,7 +218,7 @@ def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, im
 
   Args:
     density_fn: pure function (points [N, 3], stats [N, 2 * (3 + Cf)]) -> sigma [N] >= 0, e.g.
-      `lambda p, s: GeometryMLP(...).apply({'params': gmlp_params}, p, s, None)[0]`.
+      `functools.partial(models.gmlp.density_fn, models.gmlp.from_config(config.nerf), params['gmlp'])`.
     points: [X, Y, Z, 3] world metres (any leading shape works).
     images, features, world2cam, intrinsics, feature_stride, variance_scale, remat: as `view_statistics`.
     spacing: the length (metres) over which a voxel's density is integrated, e.g. the NeRF samples' spacing so

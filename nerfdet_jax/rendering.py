@@ -283,8 +283,7 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
 
   `field_fn` must be a pure function of arrays so that vmap applies; close it over the parameters:
 
-    field_fn = lambda p, s, d: GeometryMLP().apply(
-        {'params': gmlp_params}, p, s, jnp.broadcast_to(d, p.shape))
+    field_fn = functools.partial(models.gmlp.field_fn, models.gmlp.from_config(config.nerf), params['gmlp'])
     out = render_rays(field_fn, rays['origins'], rays['directions'], t, images, features, world2cam, intrinsics, 4)
 
   Args:

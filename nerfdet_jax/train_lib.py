@@ -295,6 +295,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   model = create_model(config)
   tx = make_optimizer(config, init_variables(config, model, abstract=True)['params'], spe)
   train_step = make_train_step(config, model, tx, mesh)
+  evaluator = eval_lib.Evaluator(config, model, mesh)   # compiled at the first evaluation, reused by the others
 
   loader = pipeline.make_loader(config, 'train', train=True)
   data_iter = iter(loader)
@@ -345,7 +346,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
         checkpoints.save(step, state, data_iter)
         last_good = checkpoints.path(step)
       if (eval_every and step % eval_every == 0) or step == total_steps:
-        results = _evaluate_and_keep_best(config, model, state, mesh, workdir, step, checkpoints, logger)
+        results = _evaluate_and_keep_best(config, evaluator, state, workdir, step, checkpoints, logger)
   finally:
     progress.close()
     logger.close()
@@ -353,12 +354,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
   return results
 
 
-def _evaluate_and_keep_best(config, model, state, mesh, workdir, step, checkpoints, logger) -> dict:
+def _evaluate_and_keep_best(config, evaluator, state, workdir, step, checkpoints, logger) -> dict:
   variables = {'params': state.params, 'batch_stats': state.batch_stats}
   out_dir = os.path.join(workdir, 'eval', f'step_{step}')
-  results, _ = eval_lib.evaluate(config, model, variables, mesh, max_scenes=config.train.eval_max_scenes,
-                                 out_dir=out_dir, logger=logger, step=step,
-                                 nvs=bool(config.eval.nvs and config.nerf.enabled))
+  started = time.time()
+  results, _ = evaluator(variables, max_scenes=config.train.eval_max_scenes, out_dir=out_dir, logger=logger,
+                         step=step, nvs=bool(config.eval.nvs and config.nerf.enabled))
+  logging.info('Evaluation at step %d took %.1f s', step, time.time() - started)
   scalar = {k: v for k, v in results.items() if isinstance(v, float) and k.startswith(('mAP', 'mAR', 'nvs_'))}
   logger.write(step, scalar, prefix='val')
   if ckpt_lib.BEST_METRIC in results and checkpoints.save_best(step, state, results):

@@ -62,6 +62,24 @@ def test_baseline_has_no_geometry_mlp(tmp_path):
   assert 'gmlp' not in shapes and 'mapping' not in shapes
 
 
+def test_gmlp_parameter_tree_is_one_shared_tree(tmp_path):
+  """The tree a checkpoint converter writes into: params['gmlp'][layer]{'kernel', 'bias'}, one tree used by the
+  voxel opacity and the rays (config.nerf.mlp_width 32, colour width 16, 8 mapped features at the tiny config:
+  statistics 2 * (3 + 8) = 22, input 63 + 22 = 85, skip 32 + 85 = 117, direction encoding 27)."""
+  config = _tiny(tmp_path)
+  params = train_lib.init_variables(config, abstract=True)['params']
+  shapes = {name: {k: v.shape for k, v in layer.items()} for name, layer in params['gmlp'].items()}
+  want = {'trunk_0': (85, 32), 'trunk_1': (32, 32), 'trunk_2': (32, 32), 'trunk_3': (32, 32),
+          'sigma_head': (117, 1), 'bottleneck': (117, 32), 'color_hidden': (59, 16), 'color_out': (16, 3)}
+  assert shapes == {name: {'kernel': k, 'bias': (k[1],)} for name, k in want.items()}
+  # Without the NeRF branch only the density layers exist.
+  no_nerf = _tiny(tmp_path, 'baseline')
+  with no_nerf.unlocked():
+    no_nerf.model.use_opacity = True
+  density_only = train_lib.init_variables(no_nerf, abstract=True)['params']['gmlp']
+  assert set(density_only) == {'trunk_0', 'trunk_1', 'trunk_2', 'trunk_3', 'sigma_head'}
+
+
 def _conv(cin, cout, k, bias=False):
   return cin * cout * k ** 3 + (cout if bias else 0)
 

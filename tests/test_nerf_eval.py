@@ -129,3 +129,37 @@ def test_evaluate_novel_views_averages_per_scene(tiny, tmp_path):
     per_scene.append(np.mean(values))
   np.testing.assert_allclose(results['nvs_nearest_psnr'], np.mean(per_scene), rtol=1e-4)
   assert len(list(tmp_path.glob('nvs/*_novel1_view0.png'))) == tiny.data.synthetic.num_val_scenes
+
+
+def test_second_evaluation_compiles_nothing(tiny, tmp_path):
+  """The training loop keeps one Evaluator: its second call (new parameter values, same shapes) runs the programs
+  compiled by the first, with detection, held-out views and the nearest-sources protocol all on."""
+  from jax import monitoring  # pylint: disable=g-import-not-at-top
+  from nerfdet_jax import sharding  # pylint: disable=g-import-not-at-top
+  config = config_utils.load_config('configs/synthetic.py:tiny', {
+      'data.root': tiny.data.root, 'data.data_dir': tiny.data.data_dir, 'eval.nvs_novel_views': 1,
+      'eval.nvs_nearest_sources': tiny.data.eval_n_images - 1, 'eval.nvs_protocol': 'nearest'})
+  model = train_lib.create_model(config)
+  mesh = sharding.make_mesh()
+  evaluator = eval_lib.Evaluator(config, model, mesh)
+  compiles = []
+
+  def on_event(event, duration, **kwargs):
+    del duration, kwargs
+    if event == '/jax/core/compile/backend_compile_duration':
+      compiles.append(event)
+
+  first_variables, second_variables = (
+      jax.device_put(train_lib.init_variables(config, model, seed=seed), sharding.replicated(mesh))
+      for seed in (0, 1))
+  monitoring.register_event_duration_secs_listener(on_event)
+  try:
+    first, _ = evaluator(first_variables, max_scenes=2, nvs=True)
+    assert compiles, 'the listener saw no compilation: it measures nothing'
+    compiled_by_first = len(compiles)
+    second, _ = evaluator(second_variables, max_scenes=2, nvs=True, out_dir=str(tmp_path))
+  finally:
+    monitoring.unregister_event_duration_listener(on_event)
+  assert len(compiles) == compiled_by_first, f'{len(compiles) - compiled_by_first} compilations in the second call'
+  assert {'mAP_0.25', 'nvs_psnr', 'nvs_nearest_psnr'} <= set(second)
+  assert first['nvs_psnr'] != second['nvs_psnr']      # other parameters were evaluated, not a cached result

@@ -274,3 +274,57 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   default = _tiny(root).nerf
   for key in ('density_activation', 'density_bias', 'alpha_spacing', 'color_mode', 'opacity_grad_scale'):
     assert learns[key] == default[key], key
+
+
+class _NeckInput(Exception):
+
+  def __init__(self, volume):
+    super().__init__('neck reached')
+    self.volume = volume
+
+
+def _neck_input(model, variables, batch):
+  """The volume the 3D neck is called with (the call stops there, so no neck parameters are needed)."""
+  import flax.linen as nn  # pylint: disable=g-import-not-at-top
+
+  def interceptor(next_fun, args, kwargs, context):
+    if context.module.name == 'neck' and context.method_name == '__call__':
+      raise _NeckInput(args[0])
+    return next_fun(*args, **kwargs)
+
+  try:
+    with nn.intercept_methods(interceptor):
+      outputs = model.apply(variables, batch, train=False)
+  except _NeckInput as reached:
+    return reached.volume
+  raise AssertionError(f'the neck was never called (outputs: {sorted(outputs)})')
+
+
+@pytest.mark.parametrize('mode', ['gate', 'concat'])
+def test_opacity_mode_builds_the_neck_input(root, mode):
+  """'gate' (the original): the neck reads alpha * V; 'concat': [V, alpha * V, alpha]; V is the lifted volume of
+  the model without opacity (same backbone parameters), and unobserved voxels are zero in every channel."""
+  config = _tiny(root, **{'model.opacity_mode': mode})
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config, train=False)
+  outputs = jax.jit(lambda v, b: model.apply(v, b, train=False))(variables, batch)
+  alpha, observed = np.asarray(outputs['alpha']), np.asarray(outputs['count']) > 0
+  assert 0.0 < alpha[observed].min() < alpha[observed].max() < 1.0
+  plain_config = _tiny(root, **{'model.use_opacity': False})
+  plain = np.asarray(_neck_input(train_lib.create_model(plain_config), variables, batch), np.float64)
+  volume = np.asarray(_neck_input(model, variables, batch), np.float64)
+  c = plain.shape[-1]
+  gated = plain * alpha[..., None]
+  if mode == 'gate':
+    assert volume.shape == plain.shape
+    np.testing.assert_allclose(volume, gated, rtol=1e-4, atol=1e-4)   # alpha from jit, V eager
+  else:
+    assert volume.shape[-1] == 2 * c + 1
+    np.testing.assert_allclose(volume[..., :c], plain, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(volume[..., c:2 * c], gated, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(volume[..., 2 * c], np.where(observed, alpha, 0.0), rtol=1e-4, atol=1e-5)
+  assert not np.any(volume[~observed]) and np.any(volume[observed])
+  with pytest.raises(ValueError, match='opacity_mode'):
+    bad = _tiny(root, **{'model.opacity_mode': 'sum'})
+    train_lib.init_variables(bad, train_lib.create_model(bad))

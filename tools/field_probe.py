@@ -12,6 +12,7 @@ one JSON line: training loss, PSNR, depth RMSE and delta < 1.25. It separates wh
 learn from the whole model's dynamics (backbone, detector): the README's "What the NeRF branch learns" quotes it.
 """
 
+import functools
 import json
 import os
 import time
@@ -29,7 +30,7 @@ from nerfdet_jax import losses
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
 from nerfdet_jax.data import pipeline
-from nerfdet_jax.models.gmlp import GeometryMLP
+from nerfdet_jax.models import gmlp as gmlp_lib
 
 _CONFIG = config_flags.DEFINE_config_file(
     'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].',
@@ -51,13 +52,11 @@ def main(argv):
   with config.unlocked():
     config.data.worker_count = 0
   n, stride = config.nerf, int(config.model.feature_stride)
-  mlp = GeometryMLP(width=n.mlp_width, depth=n.mlp_depth, pe_freqs=n.pe_freqs, dir_freqs=n.dir_freqs,
-                    color_width=n.color_width, density_activation=n.density_activation,
-                    density_bias=n.density_bias, color_mode=n.color_mode)
-  params = mlp.init(jax.random.key(_SEED.value), jnp.zeros((1, 3)), jnp.zeros((1, 12)), jnp.zeros((1, 3)))['params']
+  mlp = gmlp_lib.from_config(n)
+  params = gmlp_lib.init_params(mlp, jax.random.key(_SEED.value), 12, True)
   tx = optax.adam(config.optim.lr)
   opt_state = tx.init(params)
-  field = lambda p: (lambda pts, stats, d: mlp.apply({'params': p}, pts, stats, jnp.broadcast_to(d, pts.shape)))
+  field = lambda p: functools.partial(gmlp_lib.field_fn, mlp, p)
   fine = lambda key, rays: (jnp.sort(jax.random.uniform(key, (rays, n.n_importance)), axis=-1)
                             if n.n_importance > 0 else None)
 

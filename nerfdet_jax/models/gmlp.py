@@ -1,7 +1,17 @@
-"""The geometry MLP shared by the opacity field and the NeRF branch (the original's G-MLP + C-MLP)."""
+"""The geometry MLP shared by the opacity field and the NeRF branch (the original's G-MLP + C-MLP).
+
+`GeometryMLP` is the Linen module; `from_config` builds it from `config.nerf`; `field_fn(module, params, ...)` and
+`density_fn(module, params, ...)` apply a parameter tree as pure functions, which is how the model evaluates it
+inside `jax.vmap` / `lax.map` (lifting, ray rendering) and how code outside the model renders with a checkpoint's
+`params['gmlp']`.
+"""
+
+from typing import Any
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
+import ml_collections
 
 from nerfdet_jax.rendering import positional_encoding
 
@@ -47,6 +57,14 @@ class GeometryMLP(nn.Module):
   color_mode: str = 'mlp'
   dtype: jnp.dtype = jnp.float32  # compute dtype (the NeRF branch is float32 by design)
 
+  def parameters(self, stats_dim: int, with_color: bool) -> Any:
+    """The parameter tree of this bound module (created at initialisation), for callers that apply it as a pure
+    function (`field_fn`, `density_fn`) inside jax transforms. Runs the layers once on one zero point, so that the
+    tree and its initial values are those of a normal call; the colour layers exist only `with_color`."""
+    directions = jnp.zeros((1, 3), jnp.float32) if with_color else None
+    self(jnp.zeros((1, 3), jnp.float32), jnp.zeros((1, stats_dim), jnp.float32), directions)
+    return self.variables['params']
+
   def _dense(self, features: int, name: str) -> nn.Dense:
     return nn.Dense(features, dtype=self.dtype, kernel_init=nn.initializers.xavier_uniform(),
                     bias_init=nn.initializers.zeros, name=name)
@@ -87,3 +105,28 @@ class GeometryMLP(nn.Module):
     if self.color_mode == 'mean':
       return sigma, mean
     raise ValueError(f'config.nerf.color_mode must be one of {COLOR_MODES}, got {self.color_mode!r}.')
+
+
+def from_config(nerf: ml_collections.ConfigDict, **kwargs) -> GeometryMLP:
+  """The G-MLP of `config.nerf` (mlp_width, mlp_depth, pe_freqs, dir_freqs, color_width, density_activation,
+  density_bias, color_mode); kwargs go to the module (e.g. its name)."""
+  return GeometryMLP(width=nerf.mlp_width, depth=nerf.mlp_depth, pe_freqs=nerf.pe_freqs, dir_freqs=nerf.dir_freqs,
+                     color_width=nerf.color_width, density_activation=nerf.density_activation,
+                     density_bias=nerf.density_bias, color_mode=nerf.color_mode, **kwargs)
+
+
+def init_params(module: GeometryMLP, rng: jax.Array, stats_dim: int, with_color: bool) -> Any:
+  """A fresh parameter tree of `module` for `stats_dim` statistics (`GeometryMLP.parameters`)."""
+  return module.init(rng, stats_dim, with_color, method=GeometryMLP.parameters)['params']
+
+
+def field_fn(module: GeometryMLP, params: Any, points: Array, stats: Array,
+             direction: Array) -> tuple[Array, Array]:
+  """(sigma [N], rgb [N, 3]) at points [N, 3] with statistics [N, F], seen along one ray direction [3] (or one
+  per point, [N, 3])."""
+  return module.apply({'params': params}, points, stats, jnp.broadcast_to(direction, points.shape))
+
+
+def density_fn(module: GeometryMLP, params: Any, points: Array, stats: Array) -> Array:
+  """sigma [N] at points [N, 3] with statistics [N, F] (the colour layers are not evaluated)."""
+  return module.apply({'params': params}, points, stats, None)[0]

@@ -5,6 +5,7 @@ One call handles the scenes of one device, stacked on a leading axis S (usually 
 GPU). Shapes follow the batch contract of docs/conventions.md, "The batch".
 """
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -49,13 +50,6 @@ class NeRFDet(nn.Module):
   """The whole detector. `config` is the full (frozen) experiment config."""
   config: ml_collections.FrozenConfigDict  # data / model / nerf / head sections are read
 
-  def _gmlp(self, **kwargs) -> gmlp_lib.GeometryMLP:
-    n = self.config.nerf
-    return gmlp_lib.GeometryMLP(width=n.mlp_width, depth=n.mlp_depth, pe_freqs=n.pe_freqs,
-                                dir_freqs=n.dir_freqs, color_width=n.color_width,
-                                density_activation=n.density_activation, density_bias=n.density_bias,
-                                color_mode=n.color_mode, **kwargs)
-
   def uses_gmlp(self) -> bool:
     return bool(self.config.model.use_opacity or self.config.nerf.enabled)
 
@@ -68,10 +62,10 @@ class NeRFDet(nn.Module):
       batch: the device batch (docs/conventions.md) with a leading scene axis S. `scene_id` must be removed.
       train: training mode (3D-neck BatchNorm batch statistics; random rays and stratified samples).
       render: run the NeRF branch; defaults to `train and config.nerf.enabled`. Needs the 'nerf' rng when train.
-      return_fields: also return 'fields': the G-MLP as a pure `field_fn(points [S, 3], stats [S, F],
-        direction [3]) -> (sigma [S], rgb [S, 3])` and the source views it reads (images in [0, 1], mapped
-        features, world2cam, intrinsics; leading scene axis), for rendering whole images (eval_lib, --nvs).
-        Use it inside the same jitted function: the closure holds traced parameters.
+      return_fields: also return 'fields': the G-MLP's parameter tree 'gmlp' (apply it with
+        `models.gmlp.field_fn(models.gmlp.from_config(config.nerf), fields['gmlp'], ...)`) and the source views
+        it reads (images in [0, 1], mapped features, world2cam, intrinsics; leading scene axis), for rendering
+        whole images (eval_lib, --nvs).
 
     Returns:
       dict with 'cls' / 'ctr' / 'reg': lists over the 3 levels of [S, X_l, Y_l, Z_l, K] / [...] / [..., 6]
@@ -112,19 +106,13 @@ class NeRFDet(nn.Module):
     if self.uses_gmlp():
       mapped = nn.Dense(n.feature_channels, name='mapping')(p2)
       rgb01 = images.astype(jnp.float32) / 255.0
-      if self.is_initializing():
-        # Create the shared G-MLP's parameters once (colour layers only if the NeRF branch exists); the voxel
-        # and the ray paths then apply the same tree as a pure function, which jax.vmap / lax.map accept.
-        dirs = jnp.zeros((1, 3), jnp.float32) if n.enabled else None
-        self._gmlp(name='gmlp')(jnp.zeros((1, 3)), jnp.zeros((1, stats_dim(cfg))), dirs)
-      gmlp_params = self.variables['params']['gmlp']
-      gmlp = self._gmlp(parent=None)
-
-      def density_fn(pts, stats):
-        return gmlp.apply({'params': gmlp_params}, pts, stats, None)[0]
-
-      def field_fn(pts, stats, direction):
-        return gmlp.apply({'params': gmlp_params}, pts, stats, jnp.broadcast_to(direction, pts.shape))
+      # One submodule, one parameter tree for both paths (the voxel opacity and the rays), which apply the tree
+      # as a pure function (jax.vmap / lax.map accept it, a bound module they do not). The colour layers exist
+      # only with the NeRF branch.
+      gmlp_params = gmlp_lib.from_config(n, name='gmlp').parameters(stats_dim(cfg), n.enabled)
+      gmlp = gmlp_lib.from_config(n)
+      density_fn = functools.partial(gmlp_lib.density_fn, gmlp, gmlp_params)
+      field_fn = functools.partial(gmlp_lib.field_fn, gmlp, gmlp_params)
 
     if m.use_opacity:
       voxel_spacing = float(sum(m.voxel_size) / len(m.voxel_size)) if n.alpha_spacing else None
@@ -139,7 +127,13 @@ class NeRFDet(nn.Module):
         alpha = scale * alpha + (1.0 - scale) * jax.lax.stop_gradient(alpha)
       # volume * alpha[..., None], written as an einsum so that alpha's gradient is a batched dot: XLA:CPU ran
       # the multiply + channel reduction that the broadcast's transpose gives ~25x slower.
-      volume = jnp.einsum('...c,...->...c', volume, alpha)
+      gated = jnp.einsum('...c,...->...c', volume, alpha)
+      if m.opacity_mode == 'gate':
+        volume = gated
+      elif m.opacity_mode == 'concat':
+        volume = jnp.concatenate([volume, gated, alpha[..., None].astype(volume.dtype)], axis=-1)
+      else:
+        raise ValueError(f"config.model.opacity_mode={m.opacity_mode!r}: use 'gate' (the original) or 'concat'.")
     else:
       outputs['alpha'] = jnp.ones_like(count)
     volume = jnp.where(count[..., None] > 0, volume, 0.0)
@@ -156,7 +150,7 @@ class NeRFDet(nn.Module):
     if return_fields:
       if not n.enabled:
         raise ValueError('return_fields needs the NeRF branch (config.nerf.enabled=True).')
-      outputs['fields'] = dict(field_fn=field_fn, images=rgb01, features=mapped, world2cam=world2cam,
+      outputs['fields'] = dict(gmlp=gmlp_params, images=rgb01, features=mapped, world2cam=world2cam,
                                intrinsics=intrinsics)
 
     # ---- NeRF branch: rays from the held-out target views, samples lifted from the sources, G-MLP, render.
