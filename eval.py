@@ -24,6 +24,7 @@ from ml_collections import config_flags
 import numpy as np
 
 from nerfdet_jax import capture
+from nerfdet_jax import capture_eval
 from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import cli
 from nerfdet_jax import eval_lib
@@ -66,7 +67,7 @@ def main(argv):
       if diff:
         raise ckpt_lib.IncompatibleCheckpointError(
             f'--config does not match the model of {workdir!r}:\n{ckpt_lib.format_diff(diff)}')
-  config = eval_lib.with_eval_defaults(config)
+  config = ckpt_lib.with_defaults(config)
   if _CENTER_GRID.value is not None:
     with config.unlocked():
       config.eval.center_grid = _CENTER_GRID.value
@@ -85,7 +86,7 @@ def main(argv):
     folder = os.path.abspath(os.path.expanduser(_SCENE.value))
     out_dir = _OUT.value or os.path.join(workdir, f'capture_{os.path.basename(folder)}_{step}')
     try:
-      summary = eval_lib.run_capture(config, model, restored, folder, out_dir, nvs=nvs, step=step)
+      summary = capture_eval.run_capture(config, model, restored, folder, out_dir, nvs=nvs, step=step)
     except capture.CaptureError as error:
       sys.exit(f'eval.py --scene: {error}')
     prediction = summary['predictions']

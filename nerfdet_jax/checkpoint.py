@@ -18,6 +18,9 @@ import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
+from nerfdet_jax import config_defaults
+from nerfdet_jax import files
+
 CONFIG_FILE = 'config.json'
 CHECKPOINT_DIR = 'checkpoints'
 BEST_DIR = 'best'
@@ -96,10 +99,7 @@ def write_config(workdir: str, config: ml_collections.ConfigDict) -> None:
     return
   os.makedirs(workdir, exist_ok=True)
   path = os.path.join(workdir, CONFIG_FILE)
-  tmp = f'{path}.tmp-{os.getpid()}'
-  with open(tmp, 'w') as f:
-    json.dump(config_dict(config), f, indent=2, sort_keys=True)
-  os.replace(tmp, path)
+  files.write_json_atomic(path, config_dict(config), indent=2, sort_keys=True)
 
 
 def read_config_dict(workdir: str) -> dict | None:
@@ -117,6 +117,26 @@ def load_run_config(workdir: str) -> ml_collections.ConfigDict:
     raise FileNotFoundError(f'{os.path.join(workdir, CONFIG_FILE)} not found: is {workdir!r} a training workdir? '
                             'Pass --config to evaluate a checkpoint without its config.')
   config = ml_collections.ConfigDict(_tuples(saved))
+  config.lock()
+  return config
+
+
+# Sections whose fields a run saved before they existed gets from `base_config` (the original's values, which is
+# what those runs computed: every later model / NeRF field defaults to the original's behaviour).
+_BACKFILLED_SECTIONS = ('eval', 'model', 'nerf')
+
+
+def with_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """`config` with any config.eval / model / nerf field it lacks (a run saved before the field existed) set to
+  its `base_config` value."""
+  defaults = config_defaults.base_config()
+  missing = [(section, key) for section in _BACKFILLED_SECTIONS for key in defaults[section]
+             if key not in config[section]]
+  if not missing:
+    return config
+  config = ml_collections.ConfigDict(config.to_dict())
+  for section, key in missing:
+    config[section][key] = defaults[section][key]
   config.lock()
   return config
 
@@ -183,10 +203,8 @@ class RunCheckpoints:
     step = self.best.best_step()
     if step is None:
       return None
-    for info in self.best._checkpoints:  # pylint: disable=protected-access
-      if info.step == step and info.metrics:
-        return float(info.metrics[BEST_METRIC])
-    return None
+    metrics = self.best.metrics(step)
+    return float(metrics[BEST_METRIC]) if metrics and BEST_METRIC in metrics else None
 
   def close(self) -> None:
     self.latest.close()

@@ -111,6 +111,9 @@ def base_config() -> ml_collections.ConfigDict:
   n.n_importance = 0                    # coarse-to-fine: samples per ray placed by the coarse weights, rendered
                                         # with the coarse ones by the same field (original: 0, no fine pass)
   n.coarse_weight = 1.0                 # weight of the coarse rendering's photometric loss (with n_importance)
+  n.feature_grad_scale = 1.0            # scale of the NeRF branch's gradient into the 2D backbone and FPN (through
+                                        # the `mapping` of their features; original: 1; 0: the backbone learns
+                                        # from the detection loss alone and the NeRF branch trains mapping + G-MLP)
   n.opacity_grad_scale = 1.0            # scale of the detection loss's gradient into the opacity (and through it
                                         # the G-MLP); 0 = stop-gradient (original: 1)
 

@@ -1,7 +1,6 @@
 """GeometryMLP: layer widths of the original, xavier init, output ranges, and the forward pass by hand."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -8,6 +8,7 @@ import pytest
 
 from nerfdet_jax import config_utils
 from nerfdet_jax import eval_lib
+from nerfdet_jax import novel_views
 from nerfdet_jax import nerf_bounds
 from nerfdet_jax import objective
 from nerfdet_jax import train_lib
@@ -113,8 +114,8 @@ def test_novel_view_examples_use_the_nearest_frames(tiny):
 def test_evaluate_novel_views_averages_per_scene(tiny, tmp_path):
   model = train_lib.create_model(tiny)
   variables = train_lib.init_variables(tiny, model)
-  render = eval_lib.make_render_fn(tiny, model)
-  results = eval_lib.evaluate_novel_views(tiny, model, variables, out_dir=str(tmp_path), render=render)
+  render = novel_views.make_render_fn(tiny, model)
+  results = novel_views.evaluate_novel_views(tiny, model, variables, out_dir=str(tmp_path), render=render)
   assert results['nvs_nearest_scenes'] == tiny.data.synthetic.num_val_scenes
   # By hand: each view rendered alone, averaged per scene, then over scenes.
   per_scene = []

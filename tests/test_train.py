@@ -161,3 +161,19 @@ def test_training_stops_on_a_non_finite_loss(tmp_path):
   message = str(error.value)
   assert 'step 2' in message and 'cls=' in message and 'bbox=' in message
   assert str(tmp_path / 'run' / 'checkpoints' / '1') in message
+
+
+def test_best_checkpoint_keeps_the_highest_map(tmp_path):
+  """save_best replaces the best checkpoint only on a higher mAP@0.25, and the best value survives a reopening
+  (read through orbax's public metrics)."""
+  from nerfdet_jax import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
+  state = {'w': jnp.arange(3.0)}
+  runs = ckpt_lib.RunCheckpoints(str(tmp_path), keep=2)
+  assert runs.best_metric() is None
+  assert [runs.save_best(step, state, {ckpt_lib.BEST_METRIC: value})
+          for step, value in ((1, 0.3), (2, 0.2), (3, 0.5), (4, 0.5))] == [True, False, True, False]
+  assert runs.best_metric() == 0.5 and runs.best.best_step() == 3
+  runs.close()
+  reopened = ckpt_lib.RunCheckpoints(str(tmp_path), keep=2)
+  assert reopened.best_metric() == 0.5
+  reopened.close()

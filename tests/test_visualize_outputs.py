@@ -20,6 +20,7 @@ from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import config_defaults
 from nerfdet_jax import config_utils
 from nerfdet_jax import eval_lib
+from nerfdet_jax import pictures
 from nerfdet_jax import sharding
 from nerfdet_jax import train_lib
 from nerfdet_jax import visualize
@@ -197,7 +198,7 @@ def test_depth_colours_scale_bar_and_nvs_layout():
 def test_shown_predictions_and_old_run_configs():
   prediction = {'boxes': np.arange(18.0).reshape(3, 6), 'scores': np.array([0.5, 0.1, 0.3]),
                 'labels': np.array([1, 2, 3])}
-  shown = eval_lib.shown_predictions(prediction, 0.3)
+  shown = pictures.shown_predictions(prediction, 0.3)
   np.testing.assert_array_equal(shown['labels'], [1, 3])
   np.testing.assert_array_equal(shown['boxes'], prediction['boxes'][[0, 2]])
   config = config_utils.load_config('configs/synthetic.py:tiny')
@@ -205,7 +206,7 @@ def test_shown_predictions_and_old_run_configs():
   del old['eval']['visualize_score_thr'], old['eval']['visualize_views']
   del old['nerf']['color_mode'], old['nerf']['density_activation'], old['model']['detector']
   import ml_collections  # pylint: disable=import-outside-toplevel
-  filled = eval_lib.with_eval_defaults(ml_collections.ConfigDict(old))
+  filled = ckpt_lib.with_defaults(ml_collections.ConfigDict(old))
   assert filled.eval.visualize_score_thr == config.eval.visualize_score_thr and filled.eval.visualize_views == 3
   # A run saved before the NeRF options existed computed the original's field.
   assert (filled.nerf.color_mode, filled.nerf.density_activation, filled.model.detector) == ('mlp', 'relu', True)

@@ -10,6 +10,7 @@ import pytest
 
 from nerfdet_jax import config_utils
 from nerfdet_jax import eval_lib
+from nerfdet_jax import novel_views
 from nerfdet_jax import geometry
 from nerfdet_jax import lifting
 from nerfdet_jax import metrics
@@ -99,6 +100,33 @@ def test_stopped_opacity_gradient_keeps_the_detector_off_the_gmlp(root):
   before, after = run(variables['params']), run(denser)
   assert float(jnp.mean(after['alpha'])) > float(jnp.mean(before['alpha'])) + 0.05
   assert float(jnp.max(jnp.abs(after['cls'][0] - before['cls'][0]))) > 1e-3
+
+
+@pytest.mark.parametrize('scale', [1.0, 0.0])
+def test_feature_grad_scale_keeps_the_nerf_loss_off_the_2d_network(root, scale):
+  """The photometric loss trains the backbone and FPN through the mapped features (the original, scale 1) or not
+  at all (0); the mapping and the G-MLP learn from it either way, and the forward pass is the same."""
+  config = _tiny(root, 'nerf_only', **{'nerf.feature_grad_scale': scale})
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config)
+  key = jax.random.key(3, impl=config.rng_impl)
+
+  def photometric(params):
+    outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                             rngs={'nerf': key}, mutable=['batch_stats'])
+    return objective.compute_losses(outputs, batch, config)['photometric']
+
+  value, grads = jax.jit(jax.value_and_grad(photometric))(variables['params'])
+  assert _abs_sum(grads['mapping']) > 0 and _abs_sum(grads['gmlp']) > 0
+  reaches_2d = _abs_sum(grads['backbone']) > 0 and _abs_sum(grads['fpn']) > 0
+  assert reaches_2d == (scale == 1.0)
+  reference = _tiny(root, 'nerf_only')
+  ref_model = train_lib.create_model(reference)
+  ref_value = jax.jit(lambda p: objective.compute_losses(
+      ref_model.apply({'params': p, 'batch_stats': variables['batch_stats']}, batch, train=True, rngs={'nerf': key},
+                      mutable=['batch_stats'])[0], batch, reference)['photometric'])(variables['params'])
+  np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-6)
 
 
 def test_total_is_the_weighted_sum_of_its_terms(root):
@@ -246,7 +274,7 @@ def test_nerf_only_training_raises_the_held_out_psnr(root):
     updates, opt_state = tx.update(grads, opt_state, params)
     return optax.apply_updates(params, updates), batch_stats, opt_state, terms
 
-  render = eval_lib.make_render_fn(config, model)
+  render = novel_views.make_render_fn(config, model)
   margin = config.nerf.margin
   target = np.asarray(batch['target_images'][0, 0], np.float32)[margin:-margin, margin:-margin] / 255.0
 

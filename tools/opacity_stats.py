@@ -23,7 +23,6 @@ from ml_collections import config_flags
 import numpy as np
 
 from nerfdet_jax import checkpoint
-from nerfdet_jax import eval_lib
 from nerfdet_jax import geometry
 from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
@@ -63,7 +62,7 @@ def main(argv):
     if not _CKPT.value:
       raise app.UsageError('--ckpt=<run folder or checkpoint step folder> is required (or --init --config=...).')
     workdir, state_dir = checkpoint.resolve_checkpoint(_CKPT.value)
-    config = eval_lib.with_eval_defaults(checkpoint.load_run_config(workdir))
+    config = checkpoint.with_defaults(checkpoint.load_run_config(workdir))
     restored = checkpoint.restore_variables(state_dir)
   with config.unlocked():
     config.data.use_depth = True        # the true depth of the rays, to compare with

@@ -34,6 +34,8 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
+from nerfdet_jax import files
+
 # Bumped whenever a change to this file changes the rendered data: a cached folder of another version is stale.
 GENERATOR_VERSION = 1
 
@@ -777,13 +779,6 @@ def _generate_and_write(task) -> str:
   return room.scene_id
 
 
-def _write_text_atomic(path: str, text: str) -> None:
-  tmp = f'{path}.{os.getpid()}.tmp'
-  with open(tmp, 'w') as f:
-    f.write(text)
-  os.replace(tmp, path)
-
-
 def _settings_difference(found: Mapping, wanted: Mapping) -> str:
   keys = sorted(set(found) | set(wanted))
   return ', '.join(f'{k}: folder has {found.get(k)!r}, config wants {wanted.get(k)!r}'
@@ -830,7 +825,7 @@ def ensure_dataset(data_config, *, num_workers: int | None = None, progress: boo
   if dataset_complete(root, settings):
     return root
   os.makedirs(root, exist_ok=True)
-  _write_text_atomic(key_path, json.dumps(settings, indent=1, sort_keys=True))
+  files.write_text_atomic(key_path, json.dumps(settings, indent=1, sort_keys=True))
   tasks = [(root, settings, split, index) for split in SPLITS for index in range(len(scene_ids(settings, split)))
            if not os.path.isdir(os.path.join(root, 'posed_images', f'{split}_{index:04d}'))]
   if num_workers is None:
@@ -850,7 +845,7 @@ def ensure_dataset(data_config, *, num_workers: int | None = None, progress: boo
         bar.update()
   os.makedirs(os.path.join(root, 'meta_data'), exist_ok=True)
   for split in SPLITS:
-    _write_text_atomic(os.path.join(root, 'meta_data', f'scannetv2_{split}.txt'),
+    files.write_text_atomic(os.path.join(root, 'meta_data', f'scannetv2_{split}.txt'),
                        ''.join(f'{scene}\n' for scene in scene_ids(settings, split)))
   try:
     os.rmdir(os.path.join(root, '.incomplete'))   # only when empty: another process may still be writing

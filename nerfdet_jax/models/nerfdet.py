@@ -65,7 +65,7 @@ class NeRFDet(nn.Module):
       return_fields: also return 'fields': the G-MLP's parameter tree 'gmlp' (apply it with
         `models.gmlp.field_fn(models.gmlp.from_config(config.nerf), fields['gmlp'], ...)`) and the source views
         it reads (images in [0, 1], mapped features, world2cam, intrinsics; leading scene axis), for rendering
-        whole images (eval_lib, --nvs).
+        whole images (novel_views, eval.py --nvs).
 
     Returns:
       dict with 'cls' / 'ctr' / 'reg': lists over the 3 levels of [S, X_l, Y_l, Z_l, K] / [...] / [..., 6]
@@ -104,7 +104,12 @@ class NeRFDet(nn.Module):
     outputs: dict[str, Any] = {'count': count}
     field_fn = density_fn = None
     if self.uses_gmlp():
-      mapped = nn.Dense(n.feature_channels, name='mapping')(p2)
+      mapping_input = p2
+      if n.feature_grad_scale != 1.0:
+        # The value is P2; the gradients of the G-MLP's paths (rays, opacity) reach the 2D network scaled.
+        scale = float(n.feature_grad_scale)
+        mapping_input = scale * p2 + (1.0 - scale) * jax.lax.stop_gradient(p2)
+      mapped = nn.Dense(n.feature_channels, name='mapping')(mapping_input)
       rgb01 = images.astype(jnp.float32) / 255.0
       # One submodule, one parameter tree for both paths (the voxel opacity and the rays), which apply the tree
       # as a pure function (jax.vmap / lax.map accept it, a bound module they do not). The colour layers exist

@@ -1,0 +1,114 @@
+"""Novel-view synthesis of the NeRF branch: a held-out target view rendered whole from its sources
+(`make_render_fn`), the views of an evaluation batch with their PSNR / SSIM / depth metrics and pictures
+(`render_novel_views`), and the paper's protocol of novel views rendered from their nearest sources
+(`evaluate_novel_views`)."""
+
+import functools
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from nerfdet_jax import metrics
+from nerfdet_jax import rendering
+from nerfdet_jax import visualize as vis
+from nerfdet_jax.data import pipeline
+from nerfdet_jax.models import gmlp as gmlp_lib
+
+
+NVS_PROTOCOLS = ('heldout', 'nearest')
+
+
+def make_render_fn(config: ml_collections.ConfigDict, model):
+  """Jitted `(variables, scene_batch, target_index) -> dict(rgb [H, W, 3], depth [H, W], opacity, valid)` that
+  renders one held-out target view of ONE scene (batch with a leading axis of 1) with deterministic samples,
+  in chunks of config.nerf.render_chunk rays."""
+  n = config.nerf
+  gmlp = gmlp_lib.from_config(n)
+
+  def render(variables, batch, target_index):
+    outputs = model.apply(variables, batch, train=False, render=False, return_fields=True)
+    fields = outputs['fields']
+    field_fn = functools.partial(gmlp_lib.field_fn, gmlp, fields['gmlp'])
+    intr = batch['target_intrinsics'][0, target_index].astype(jnp.float32)
+    w2c = batch['target_world2cam'][0, target_index].astype(jnp.float32)
+    return rendering.render_image(
+        field_fn, intr, w2c, batch['target_images'].shape[2:4], n.near, n.far, n.n_samples,
+        fields['images'][0], fields['features'][0], fields['world2cam'][0], fields['intrinsics'][0],
+        config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
+        min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale, spacing=n.alpha_spacing,
+        n_importance=n.n_importance)
+
+  return jax.jit(render, static_argnums=())
+
+
+def render_novel_views(config, model, variables, host_batch, out_dir, render=None) -> list[dict]:
+  """Renders the first config.eval.nvs_views target views of each valid scene of a host batch; returns per-view
+  metric records and writes into out_dir/nvs, per view, `<scene>_view<v>.png` (rendered colour | ground truth |
+  rendered depth [| ground-truth depth] | depth scale in metres, `visualize.nvs_comparison`) and
+  `<scene>_view<v>_depth.png` (uint16 millimetres, rendered | ground truth). `render`: a `make_render_fn` to
+  reuse (built here if None)."""
+  import cv2  # pylint: disable=g-import-not-at-top
+  render = make_render_fn(config, model) if render is None else render
+  margin = config.nerf.margin
+  records = []
+  arrays = {k: v for k, v in host_batch.items() if isinstance(v, np.ndarray) and v.dtype.kind in 'biuf'}
+  for s in range(host_batch['images'].shape[0]):
+    if not host_batch['scene_valid'][s]:
+      continue
+    scene = jax.tree.map(lambda x: jnp.asarray(x[s:s + 1]), arrays)
+    for v in range(min(config.eval.nvs_views, host_batch['target_images'].shape[1])):
+      out = jax.device_get(render(variables, scene, v))
+      gt = host_batch['target_images'][s, v].astype(np.float32) / 255.0
+      gt = gt[margin:gt.shape[0] - margin, margin:gt.shape[1] - margin] if margin else gt
+      pred = np.clip(np.asarray(out['rgb']), 0.0, 1.0)
+      record = {'scene_id': str(host_batch['scene_id'][s]), 'psnr': metrics.psnr(pred, gt),
+                'ssim': metrics.ssim(pred, gt)}
+      gt_depth = host_batch['target_depth'][s, v]
+      gt_depth = gt_depth[margin:gt_depth.shape[0] - margin, margin:gt_depth.shape[1] - margin] if margin else gt_depth
+      if np.any(gt_depth > 0):
+        record.update({f'depth_{k}': val for k, val in metrics.depth_metrics(np.asarray(out['depth']),
+                                                                            gt_depth).items()})
+      records.append(record)
+      if out_dir and jax.process_index() == 0:
+        folder = os.path.join(out_dir, 'nvs')
+        os.makedirs(folder, exist_ok=True)
+        name = f'{record["scene_id"]}_view{v}'
+        title = f'{name}  PSNR {record["psnr"]:.2f} dB  SSIM {record["ssim"]:.3f}'
+        picture = vis.nvs_comparison(pred, gt, np.asarray(out['depth']), gt_depth, title=title)
+        cv2.imwrite(os.path.join(folder, f'{name}.png'), picture[..., ::-1])
+        depth_mm = np.concatenate([np.asarray(out['depth']), gt_depth], axis=1) * 1000.0
+        cv2.imwrite(os.path.join(folder, f'{name}_depth.png'), np.clip(depth_mm, 0, 65535).astype(np.uint16))
+  return records
+
+
+def evaluate_novel_views(config: ml_collections.ConfigDict, model, variables: dict, *, split: str | None = None,
+                         max_scenes: int = -1, out_dir: str | None = None, render=None) -> dict[str, Any]:
+  """The paper's novel-view protocol (IBRNet's), `config.eval.nvs_protocol = 'nearest'`: per scene,
+  config.eval.nvs_novel_views novel views evenly spread over its frames, each rendered from the
+  config.eval.nvs_nearest_sources frames nearest to it (`pipeline.nearest_sources`); the metrics are averaged per
+  scene, then over scenes. Runs on this process's first device; the model must have been built for that many
+  source views (it is: the view count is only a shape). Returns {'nvs_nearest_<metric>': mean, 'nvs_nearest_scenes'}
+  and writes the pictures into out_dir/nvs as `<scene>_novel<k>_view0.png` (`render_novel_views`).
+  """
+  e = config.eval
+  render = make_render_fn(config, model) if render is None else render
+  folder = out_dir if jax.process_index() == 0 else None
+  per_scene = []
+  examples = pipeline.novel_view_examples(config, split or config.data.val_split, int(e.nvs_novel_views),
+                                          int(e.nvs_nearest_sources), max_scenes)
+  for scene_examples in examples:
+    records = []
+    for k, example in enumerate(scene_examples):
+      host_batch = {key: np.asarray(value)[None] for key, value in example.items()}
+      host_batch['scene_id'] = np.asarray([f'{example["scene_id"]}_novel{k}'])
+      records.extend(render_novel_views(config, model, variables, host_batch, folder, render=render))
+    keys = [key for key in records[0] if key != 'scene_id']
+    per_scene.append({key: float(np.nanmean([r.get(key, np.nan) for r in records])) for key in keys})
+  results = {f'nvs_nearest_{key}': float(np.nanmean([r.get(key, np.nan) for r in per_scene]))
+             for key in per_scene[0]}
+  results['nvs_nearest_scenes'] = len(per_scene)
+  return results
