@@ -15,31 +15,23 @@ The values are those of the original's `configs/nerfdet/nerfdet_res50_2x_low_res
 
 import ml_collections
 
-from nerfdet_jax.config_defaults import COMMON_VARIANTS, apply_common_variant, base_config
+from nerfdet_jax.config_defaults import apply_variants, base_config
 
 
-def apply_variant(c: ml_collections.ConfigDict, variant: str) -> None:
-  if apply_common_variant(c, variant):
-    return
-  if variant == 'r101':
-    c.model.backbone.depth = 101
-    c.data.train_n_images = 48           # 38 sources + 10 targets
-  elif variant == 'paper':
-    # nerfdet_res101_2x_orign_res_depth_sp.py: 640x480, 20 train / 50 test sources, depth supervision.
-    c.model.backbone.depth = 101
-    c.data.image_size = (480, 640)
-    c.data.train_n_images = 30
-    c.data.eval_n_images = 51
-    c.data.use_depth = True
-    c.nerf.depth_supervision = True
-  else:
-    raise ValueError(f'Unknown variant {variant!r} of configs/scannet.py; known: '
-                     f'{", ".join(COMMON_VARIANTS + ("r101", "paper"))} (comma-separated).')
+def _r101(c: ml_collections.ConfigDict) -> None:
+  c.model.backbone.depth = 101
+  c.data.train_n_images = 48             # 38 sources + 10 targets
+
+
+def _paper(c: ml_collections.ConfigDict) -> None:
+  # nerfdet_res101_2x_orign_res_depth_sp.py: 640x480, 20 train / 50 test sources, depth supervision.
+  c.model.backbone.depth = 101
+  c.data.image_size = (480, 640)
+  c.data.train_n_images = 30
+  c.data.eval_n_images = 51
+  c.data.use_depth = True
+  c.nerf.depth_supervision = True
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
-  c = base_config()
-  for variant in filter(None, (arg or '').split(',')):
-    apply_variant(c, variant.strip())
-  c.lock()
-  return c
+  return apply_variants(base_config(), arg, 'configs/scannet.py', {'r101': _r101, 'paper': _paper})

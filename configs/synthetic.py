@@ -13,11 +13,9 @@ import os
 
 import ml_collections
 
-from nerfdet_jax.config_defaults import COMMON_VARIANTS, apply_common_variant, base_config
+from nerfdet_jax.config_defaults import apply_variants, base_config
+from nerfdet_jax.data import synthetic
 
-# Furniture classes of the generator, with the NYU40 ids the ScanNet reader maps (so one reader serves both).
-SYNTHETIC_CLASSES = ('cabinet', 'bed', 'chair', 'sofa', 'table', 'bookshelf', 'desk')
-SYNTHETIC_NYU40_IDS = (3, 4, 5, 6, 7, 10, 14)
 
 
 def _cache_dir() -> str:
@@ -30,8 +28,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   d.name = 'synthetic_rooms'
   d.root = os.path.join(_cache_dir(), 'synthetic', 'default')
   d.data_dir = os.path.join(_cache_dir(), 'tfds')
-  d.class_names = SYNTHETIC_CLASSES
-  d.nyu40_ids = SYNTHETIC_NYU40_IDS
+  # The generator's furniture classes, with the NYU40 ids the ScanNet reader maps (so one reader serves both).
+  d.class_names = synthetic.CLASSES
+  d.nyu40_ids = tuple(synthetic.NYU40_IDS[name] for name in synthetic.CLASSES)
   d.image_size = (120, 160)
   d.train_n_images = 12                 # 10 sources + 2 NeRF targets
   d.train_target_views = 2
@@ -69,7 +68,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   n.color_mode = 'residual'
   n.opacity_grad_scale = 0.0
 
-  h.n_classes = len(SYNTHETIC_CLASSES)
+  h.n_classes = len(synthetic.CLASSES)
   h.nms_pre = 500
   h.max_outputs = 200
 
@@ -83,17 +82,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.eval.nvs_novel_views = 4            # the 'nearest' protocol on 40-frame rooms: 4 novel views x 20 sources
   c.eval.nvs_nearest_sources = 20
 
-  for variant in filter(None, (arg or '').split(',')):
-    variant = variant.strip()
-    if apply_common_variant(c, variant):
-      continue
-    if variant == 'tiny':
-      _tiny(c)
-    else:
-      raise ValueError(f'Unknown variant {variant!r} of configs/synthetic.py; known: '
-                       f'{", ".join(COMMON_VARIANTS + ("tiny",))} (comma-separated).')
-  c.lock()
-  return c
+  return apply_variants(c, arg, 'configs/synthetic.py', {'tiny': _tiny})
 
 
 def _tiny(c: ml_collections.ConfigDict) -> None:

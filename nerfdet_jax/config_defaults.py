@@ -4,6 +4,8 @@
 The numbers follow the original's `configs/nerfdet/nerfdet_res50_2x_low_res.py` unless a comment says otherwise.
 """
 
+from collections.abc import Callable
+
 import ml_collections
 
 SCANNET_CLASSES = (
@@ -211,3 +213,19 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
 
 
 COMMON_VARIANTS = ('depth', 'baseline', 'nerf_only', 'nerf_learns', 'nerf_original', 'bf16')
+
+
+def apply_variants(c: ml_collections.ConfigDict, arg: str | None, config_file: str,
+                   own: dict[str, Callable[[ml_collections.ConfigDict], None]]) -> ml_collections.ConfigDict:
+  """Applies the comma-separated variants of `--config=<config_file>:<arg>` in order: the common ones
+  (COMMON_VARIANTS) and the config file's `own` (name -> function editing the config in place); an unknown name
+  is an error listing the known ones. Returns `c`, locked."""
+  for variant in filter(None, (v.strip() for v in (arg or '').split(','))):
+    if apply_common_variant(c, variant):
+      continue
+    if variant not in own:
+      raise ValueError(f'Unknown variant {variant!r} of {config_file}; known: '
+                       f'{", ".join(COMMON_VARIANTS + tuple(own))} (comma-separated).')
+    own[variant](c)
+  c.lock()
+  return c
