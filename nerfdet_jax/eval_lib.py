@@ -84,7 +84,8 @@ class Evaluator:
 
   def __init__(self, config: ml_collections.ConfigDict, model, mesh):
     if config.eval.nvs_protocol not in novel_views.NVS_PROTOCOLS:
-      raise ValueError(f'config.eval.nvs_protocol must be one of {novel_views.NVS_PROTOCOLS}, got {config.eval.nvs_protocol!r}.')
+      raise ValueError(f'config.eval.nvs_protocol must be one of {novel_views.NVS_PROTOCOLS}, '
+                       f'got {config.eval.nvs_protocol!r}.')
     self.config, self.model, self.mesh = config, model, mesh
     self.detector = bool(config.model.detector)
     if not self.detector and not config.nerf.enabled:
@@ -154,7 +155,8 @@ class Evaluator:
         mask = np.asarray(gt_mask[s], bool)
         ground_truths.append({'boxes': np.asarray(gt_boxes[s])[mask], 'labels': np.asarray(gt_labels[s])[mask]})
       if nvs:
-        nvs_records.extend(novel_views.render_novel_views(config, self.model, variables, host_batch, out_dir, render=render))
+        nvs_records.extend(novel_views.render_novel_views(config, self.model, variables, host_batch, out_dir,
+                                                          render=render))
       if 0 < max_scenes <= num_evaluated:
         predictions, ground_truths = predictions[:max_scenes], ground_truths[:max_scenes]
         num_evaluated = max_scenes
@@ -170,8 +172,8 @@ class Evaluator:
         if key != 'scene_id':
           results[f'nvs_{key}'] = float(np.nanmean([r.get(key, np.nan) for r in nvs_records]))
     if nvs and config.eval.nvs_protocol == 'nearest':
-      results.update(novel_views.evaluate_novel_views(config, self.model, variables, split=split, max_scenes=max_scenes,
-                                          out_dir=out_dir, render=render))
+      results.update(novel_views.evaluate_novel_views(config, self.model, variables, split=split,
+                                                      max_scenes=max_scenes, out_dir=out_dir, render=render))
     if step is not None:
       results['step'] = int(step)
     if out_dir and jax.process_index() == 0:

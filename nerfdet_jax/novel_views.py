@@ -42,7 +42,7 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
         min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale, spacing=n.alpha_spacing,
         n_importance=n.n_importance)
 
-  return jax.jit(render, static_argnums=())
+  return jax.jit(render)
 
 
 def render_novel_views(config, model, variables, host_batch, out_dir, render=None) -> list[dict]:

@@ -102,6 +102,16 @@ def test_stopped_opacity_gradient_keeps_the_detector_off_the_gmlp(root):
   assert float(jnp.max(jnp.abs(after['cls'][0] - before['cls'][0]))) > 1e-3
 
 
+@pytest.mark.parametrize('scale', [1.0, 0.25, 0.0])
+def test_scaled_gradient_closed_form(scale):
+  from nerfdet_jax.models import nerfdet  # pylint: disable=g-import-not-at-top
+  x = jnp.asarray([0.5, -2.0, 3.0])
+  c = jnp.asarray([1.0, 2.0, -4.0])
+  np.testing.assert_array_equal(nerfdet.scaled_gradient(x, scale), x)
+  grad = jax.grad(lambda v: jnp.sum(nerfdet.scaled_gradient(v, scale) ** 2 * c))(x)
+  np.testing.assert_allclose(grad, scale * 2 * x * c, rtol=1e-6)
+
+
 @pytest.mark.parametrize('scale', [1.0, 0.0])
 def test_feature_grad_scale_keeps_the_nerf_loss_off_the_2d_network(root, scale):
   """The photometric loss trains the backbone and FPN through the mapped features (the original, scale 1) or not

@@ -41,6 +41,16 @@ def normalize_images(images: jax.Array) -> jax.Array:
   return (images.astype(jnp.float32) - mean) / std
 
 
+def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
+  """x in the forward pass; its cotangent multiplied by `scale` in the backward pass (0: stop_gradient)."""
+  scale = float(scale)
+  if scale == 1.0:
+    return x
+  if scale == 0.0:
+    return jax.lax.stop_gradient(x)
+  return scale * x + (1.0 - scale) * jax.lax.stop_gradient(x)
+
+
 def stats_dim(config: ml_collections.ConfigDict) -> int:
   """Width of the per-point view statistics: [rgb mean, feature mean, rgb exp(-var), feature exp(-var)]."""
   return 2 * (3 + config.nerf.feature_channels)
@@ -104,12 +114,8 @@ class NeRFDet(nn.Module):
     outputs: dict[str, Any] = {'count': count}
     field_fn = density_fn = None
     if self.uses_gmlp():
-      mapping_input = p2
-      if n.feature_grad_scale != 1.0:
-        # The value is P2; the gradients of the G-MLP's paths (rays, opacity) reach the 2D network scaled.
-        scale = float(n.feature_grad_scale)
-        mapping_input = scale * p2 + (1.0 - scale) * jax.lax.stop_gradient(p2)
-      mapped = nn.Dense(n.feature_channels, name='mapping')(mapping_input)
+      # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
+      mapped = nn.Dense(n.feature_channels, name='mapping')(scaled_gradient(p2, n.feature_grad_scale))
       rgb01 = images.astype(jnp.float32) / 255.0
       # One submodule, one parameter tree for both paths (the voxel opacity and the rays), which apply the tree
       # as a pure function (jax.vmap / lax.map accept it, a bound module they do not). The colour layers exist
@@ -126,10 +132,8 @@ class NeRFDet(nn.Module):
                                                              spacing=voxel_spacing)[0]
       alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics)
       outputs['alpha'] = alpha
-      if n.opacity_grad_scale != 1.0:
-        # The value is alpha; the detection loss's gradient reaches the G-MLP scaled (0: not at all).
-        scale = float(n.opacity_grad_scale)
-        alpha = scale * alpha + (1.0 - scale) * jax.lax.stop_gradient(alpha)
+      # The detection loss's gradient reaches the G-MLP through alpha scaled (0: not at all).
+      alpha = scaled_gradient(alpha, n.opacity_grad_scale)
       # volume * alpha[..., None], written as an einsum so that alpha's gradient is a batched dot: XLA:CPU ran
       # the multiply + channel reduction that the broadcast's transpose gives ~25x slower.
       gated = jnp.einsum('...c,...->...c', volume, alpha)
