@@ -1,0 +1,216 @@
+"""Records the original NeRF-Det's modules' outputs under seeded weights, for tests/test_convert.py.
+
+Run at development time, with PyTorch and the original's source (neither is a dependency of this project):
+
+  git --git-dir=$MIRROR archive HEAD | tar -x -C $NERFDET_SRC     # github facebookresearch/NeRF-Det
+  PYTHONPATH=.:$HARNESS $TORCH_PYTHON tools/original_parity.py --out=tests/data/original_parity
+
+$HARNESS holds `official_loader.py`, which imports the original's pure-torch modules (`FastIndoorImVoxelNeck`,
+`ScanNetImVoxelHeadV2`, `VanillaNeRFRadianceField`) unmodified behind stand-ins for the mmcv / mmdet imports it
+does not need. The backbone and FPN come from mmdet, which the original's repository does not carry; they are
+rebuilt here in torch with mmdet's names and computation (ResNet-50 'pytorch' style, stride on the 3x3 conv,
+BatchNorm in eval mode; FPN laterals, nearest top-down sums, the P2 output convolution).
+
+The shell module holds every sub-module of the original's `nerfdet` under its attribute names (`backbone`,
+`neck`, `neck_3d`, `bbox_head`, `nerf_mlp`, `mapping`, and the unused `cov`, `mean_mapping`, `cov_mapping`,
+`mapping_2d`), so its state dict has the released checkpoints' keys. Every weight and BatchNorm statistic is set
+from `nerfdet_jax.seeded_weights` (the fixture stores the seed, not the weights); the positional encoders'
+constant buffers keep their values. Written:
+
+  keys.json    {key: shape} of the whole state dict, the seed, the original's commit
+  parity.npz   inputs and outputs: P2 of the backbone + FPN on an image batch; the 3D neck + head on a volume
+               (centerness, distances, logits per level); `mapping` on features; the NeRF MLP's colour and
+               density on points, statistics and directions; and the encoders' buffers
+  bare.pth, mmcv.pth, torch_files.npz
+               small files written by torch.save for the reader `nerfdet_jax.torch_files`: a bare state dict and
+               an mmcv checkpoint ({'meta', 'state_dict', 'optimizer'}) of tensors in every layout the reader
+               must handle (views with strides and offsets into one storage, float16, bfloat16, int64, bool, 0-d,
+               a Parameter), and their values
+"""
+
+import argparse
+import collections
+import json
+import os
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+import official_loader  # from the harness folder on PYTHONPATH
+from nerfdet_jax import seeded_weights
+
+SEED = 20261216
+
+
+class Bottleneck(nn.Module):
+  expansion = 4
+
+  def __init__(self, inplanes, planes, stride, downsample):
+    super().__init__()
+    self.conv1 = nn.Conv2d(inplanes, planes, 1, bias=False)
+    self.bn1 = nn.BatchNorm2d(planes)
+    self.conv2 = nn.Conv2d(planes, planes, 3, stride, 1, bias=False)
+    self.bn2 = nn.BatchNorm2d(planes)
+    self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
+    self.bn3 = nn.BatchNorm2d(planes * 4)
+    self.downsample = downsample
+
+  def forward(self, x):
+    out = F.relu(self.bn1(self.conv1(x)))
+    out = F.relu(self.bn2(self.conv2(out)))
+    out = self.bn3(self.conv3(out))
+    identity = x if self.downsample is None else self.downsample(x)
+    return F.relu(out + identity)
+
+
+class ResNet(nn.Module):
+  """mmdet's ResNet (style 'pytorch') under its state-dict names; returns C2..C5."""
+
+  def __init__(self, blocks=(3, 4, 6, 3)):
+    super().__init__()
+    self.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+    self.bn1 = nn.BatchNorm2d(64)
+    inplanes = 64
+    for stage, (count, planes, stride) in enumerate(zip(blocks, (64, 128, 256, 512), (1, 2, 2, 2)), start=1):
+      layers = []
+      for index in range(count):
+        s = stride if index == 0 else 1
+        down = None
+        if index == 0:
+          down = nn.Sequential(nn.Conv2d(inplanes, planes * 4, 1, s, bias=False), nn.BatchNorm2d(planes * 4))
+        layers.append(Bottleneck(inplanes, planes, s, down))
+        inplanes = planes * 4
+      setattr(self, f'layer{stage}', nn.Sequential(*layers))
+
+  def forward(self, x):
+    x = F.max_pool2d(F.relu(self.bn1(self.conv1(x))), 3, 2, 1)
+    outs = []
+    for stage in range(1, 5):
+      x = getattr(self, f'layer{stage}')(x)
+      outs.append(x)
+    return outs
+
+
+class ConvModule(nn.Module):
+  def __init__(self, cin, cout, k):
+    super().__init__()
+    self.conv = nn.Conv2d(cin, cout, k, padding=k // 2)
+
+  def forward(self, x):
+    return self.conv(x)
+
+
+class FPN(nn.Module):
+  """mmdet's FPN (4 inputs, 4 outputs, nearest top-down); only P2 is returned, as the original uses only it."""
+
+  def __init__(self, in_channels=(256, 512, 1024, 2048), out_channels=256):
+    super().__init__()
+    self.lateral_convs = nn.ModuleList(ConvModule(c, out_channels, 1) for c in in_channels)
+    self.fpn_convs = nn.ModuleList(ConvModule(out_channels, out_channels, 3) for _ in in_channels)
+
+  def forward(self, inputs):
+    laterals = [conv(x) for conv, x in zip(self.lateral_convs, inputs)]
+    for i in range(len(laterals) - 1, 0, -1):
+      laterals[i - 1] = laterals[i - 1] + F.interpolate(laterals[i], size=laterals[i - 1].shape[2:], mode='nearest')
+    return self.fpn_convs[0](laterals[0])
+
+
+class Shell(nn.Module):
+  """The original `nerfdet`'s sub-modules under its attribute names (nerfdet.py __init__, R50 low-res config)."""
+
+  def __init__(self, ns):
+    super().__init__()
+    self.backbone = ResNet()
+    self.neck = FPN()
+    self.neck_3d = ns.neck.FastIndoorImVoxelNeck(in_channels=256, n_blocks=[1, 1, 1], out_channels=128)
+    self.bbox_head = ns.head.ScanNetImVoxelHeadV2(n_classes=18, n_channels=128, n_reg_outs=6, n_scales=3,
+                                                  limit=27, centerness_topk=18)
+    feature_dim = 256 // 4
+    self.nerf_mlp = ns.nerf_mlp.VanillaNeRFRadianceField(net_depth=4, net_width=256, skip_layer=3,
+                                                         feature_dim=feature_dim + 6, net_depth_condition=1,
+                                                         net_width_condition=128)
+    self.cov = nn.Sequential(nn.Conv3d(256, 256, 3, padding=1), nn.ReLU(), nn.Conv3d(256, 256, 3, padding=1),
+                             nn.ReLU(), nn.Conv3d(256, 1, 1))
+    self.mean_mapping = nn.Sequential(nn.Conv3d(256, feature_dim // 2, 1))
+    self.cov_mapping = nn.Sequential(nn.Conv3d(256, feature_dim // 2, 1))
+    self.mapping = nn.Sequential(nn.Linear(256, feature_dim // 2))
+    self.mapping_2d = nn.Sequential(nn.Conv2d(256, feature_dim // 2, 1))
+
+
+def _constant(key: str) -> bool:
+  return key.endswith('num_batches_tracked') or key.endswith('.scales')
+
+
+def write_torch_files(out: str) -> None:
+  base = torch.arange(24, dtype=torch.float32).reshape(4, 6)
+  generator = torch.Generator().manual_seed(0)
+  state = collections.OrderedDict()
+  state['a.weight'] = base
+  state['a.transposed'] = base.t()            # a strided view of the same storage
+  state['a.slice'] = base[1:, 2:]             # a view at an offset
+  state['b.half'] = torch.randn(3, 2, generator=generator).half()
+  state['b.bfloat16'] = torch.randn(5, generator=generator).bfloat16()
+  state['b.long'] = torch.tensor([1, 2, 3], dtype=torch.int64)
+  state['b.scalar'] = torch.tensor(1.5)
+  state['b.bool'] = torch.tensor([True, False])
+  state['c.parameter'] = nn.Parameter(torch.ones(2, 2))
+  torch.save(state, os.path.join(out, 'bare.pth'))
+  torch.save({'meta': {'mmcv_version': '1.6.0', 'CLASSES': ('cabinet', 'bed'), 'epoch': 12, 'config': 'x = 1'},
+              'state_dict': state,
+              'optimizer': {'state': {0: {'exp_avg': torch.zeros(2)}}, 'param_groups': [{'lr': 1e-3}]}},
+             os.path.join(out, 'mmcv.pth'))
+  np.savez(os.path.join(out, 'torch_files.npz'),
+           **{k: v.detach().float().numpy() if v.dtype == torch.bfloat16 else v.detach().numpy()
+              for k, v in state.items()})
+
+
+def main():
+  parser = argparse.ArgumentParser()
+  parser.add_argument('--out', default='tests/data/original_parity')
+  args = parser.parse_args()
+  torch.set_grad_enabled(False)
+  ns = official_loader.load()
+  shell = Shell(ns).eval()
+  state = shell.state_dict()
+  shapes = {k: tuple(v.shape) for k, v in state.items() if not _constant(k)}
+  seeded = seeded_weights.seeded_state_dict(shapes, SEED)
+  shell.load_state_dict({k: (torch.from_numpy(seeded[k]) if k in seeded else v) for k, v in state.items()})
+
+  rng = np.random.default_rng(0)
+  data = {}
+  data['image'] = rng.standard_normal((2, 3, 64, 96)).astype(np.float32)
+  data['p2'] = shell.neck(shell.backbone(torch.from_numpy(data['image']))).numpy()
+  data['volume'] = rng.standard_normal((1, 256, 16, 8, 8)).astype(np.float32)
+  levels = shell.neck_3d(torch.from_numpy(data['volume']))
+  centerness, distances, logits = shell.bbox_head(levels)
+  for level in range(3):
+    data[f'ctr_{level}'] = centerness[level].numpy()
+    data[f'reg_{level}'] = distances[level].numpy()
+    data[f'cls_{level}'] = logits[level].numpy()
+  data['map_in'] = rng.standard_normal((5, 256)).astype(np.float32)
+  data['map_out'] = shell.mapping(torch.from_numpy(data['map_in'])).numpy()
+  data['points'] = rng.uniform(-3.0, 3.0, (64, 3)).astype(np.float32)
+  data['stats'] = rng.uniform(0.0, 1.0, (64, 70)).astype(np.float32)
+  data['directions'] = rng.standard_normal((64, 3)).astype(np.float32)
+  rgb, sigma = shell.nerf_mlp(torch.from_numpy(data['points']), torch.from_numpy(data['directions']),
+                              torch.from_numpy(data['stats']))
+  data['rgb'], data['sigma'] = rgb.numpy(), sigma.numpy()[:, 0]
+  data['raw_sigma'] = shell.nerf_mlp.mlp.query_density(shell.nerf_mlp.posi_encoder(
+      torch.from_numpy(data['points'])), torch.from_numpy(data['stats'])).numpy()[:, 0]
+  for key, value in state.items():
+    if key.endswith('.scales'):
+      data['buffer:' + key] = value.numpy()
+  os.makedirs(args.out, exist_ok=True)
+  np.savez_compressed(os.path.join(args.out, 'parity.npz'), **data)
+  with open(os.path.join(args.out, 'keys.json'), 'w') as f:
+    json.dump({'seed': SEED, 'commit': official_loader.official_commit(), 'torch': torch.__version__,
+               'keys': {k: list(v.shape) for k, v in state.items()}}, f, indent=1)
+  write_torch_files(args.out)
+  print(f'{len(state)} keys, {sum(v.numel() for v in state.values()):,} values; outputs: '
+        + ', '.join(f'{k} {v.shape}' for k, v in data.items() if not k.startswith('buffer:')))
+
+
+if __name__ == '__main__':
+  main()
