@@ -80,6 +80,20 @@ def base_config() -> ml_collections.ConfigDict:
                                         # the ungated features stay, the gated ones and the opacity are added)
   m.detector = True                     # False (variant nerf_only): no 3D neck, head or detection loss; the G-MLP
                                         # and the 2D network learn from the rendering loss alone
+  # The original's computation where this project computes otherwise and its released weights notice
+  # (variant `original`; README, "Differences from the original"). All False: this project's way.
+  m.original = o = ml_collections.ConfigDict()
+  o.image_hw = (0, 0)                   # the resized frames' size before padding, which the original's quirks
+                                        # refer to (ScanNet's 1296 x 968 frames -> (239, 320)); (0, 0) = image_size
+  o.zero_padding = False                # pad the NORMALISED images with zeros (the original pads after Normalize;
+                                        # here the uint8 frame is zero-padded, i.e. padded with -mean / std)
+  o.bgr_colors = False                  # NeRF statistics and targets in BGR order after the original's truncating
+                                        # uint8 round trip of the normalised image (floor, padding = the mean)
+  o.unpadded_lifting = False            # P2 sliced to image_hw // stride before the lifting (59 of 60 rows)
+  o.voxel_statistics = False            # the voxel path's G-MLP input as the original (lifting.
+                                        # original_voxel_statistics): nearest pixel, the `mapping` bias of views
+                                        # that miss in the mean, variance over all views, 1e6 where unseen,
+                                        # mean / exp(-var) interleaved per channel
 
   # ------------------------------------------------------------------ NeRF branch / shared G-MLP
   c.nerf = n = ml_collections.ConfigDict()
@@ -205,6 +219,16 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     n = c.nerf
     n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
     n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
+  elif variant == 'original':
+    # The original's computation throughout (the released checkpoints' model), its NeRF branch included.
+    apply_common_variant(c, 'nerf_original')
+    o = c.model.original
+    o.zero_padding = o.bgr_colors = o.unpadded_lifting = o.voxel_statistics = True
+    if c.data.name == 'scannet_multiview':
+      # ScanNet's 1296 x 968 colour frames resized with the keep-ratio rule (320 x 239 at the low-res size).
+      height, width = c.data.image_size
+      scale = min(width / 1296, height / 968)
+      o.image_hw = (int(968 * scale + 0.5), int(1296 * scale + 0.5))
   elif variant == 'bf16':
     c.model.dtype = 'bfloat16'
   else:
@@ -212,7 +236,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
   return True
 
 
-COMMON_VARIANTS = ('depth', 'baseline', 'nerf_only', 'nerf_learns', 'nerf_original', 'bf16')
+COMMON_VARIANTS = ('depth', 'baseline', 'nerf_only', 'nerf_learns', 'nerf_original', 'original', 'bf16')
 
 
 def apply_variants(c: ml_collections.ConfigDict, arg: str | None, config_file: str,

@@ -238,3 +238,73 @@ def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, im
   # -expm1(-sigma) == 1 - exp(-sigma), exact for small sigma.
   alpha = -jnp.expm1(-sigma)
   return jnp.reshape(alpha, lead_shape), jnp.reshape(n_views, lead_shape)
+
+
+def original_voxel_statistics(points: Array, colors: Array, mapped: Array, mapping_bias: Array, world2cam: Array,
+                              intrinsics: Array, feature_stride: int, *, remat: bool = True) -> tuple[Array, Array]:
+  """The G-MLP input at voxel points exactly as the original computes it (`config.model.original.voxel_statistics`).
+
+  Per view, a point is projected at image resolution and at the feature stride and read at the nearest pixel
+  (rounded half to even), each with its own bounds (0 <= u < w, 0 <= v < h, depth > 0) on the maps as given (the
+  caller slices them to the unpadded image, as the original does). A view that misses the point contributes 0 to
+  the colour and the `mapping` bias to the features (the original maps the zero-filled per-view volume through its
+  Linear layer). With n the number of views whose FEATURE projection sees the point:
+    mean = sum over ALL views / (n + 1e-8),  var = sum over ALL views of (x - mean)^2 / (n + 1e-8),
+  var = 1e6 where n == 0, and the statistics are interleaved per channel, [mean_0, exp(-var_0), mean_1, ...] (the
+  original concatenates mean and exp(-var) along the grid's x axis, which its flattening turns into an interleave).
+
+  Args:
+    points: [N, 3] world metres.
+    colors: [V, H, W, 3] float colours (the original's: BGR after the uint8 round trip, in [0, 1]).
+    mapped: [V, h, w, Cf] the `mapping` of P2 at every pixel (Linear, so mapping(P2 at a pixel) = mapped there).
+    mapping_bias: [Cf] the `mapping` bias.
+    world2cam: [V, 4, 4]; intrinsics: [V, 3, 3] at image resolution; feature_stride: pixels per feature pixel.
+    remat: checkpoint the per-view scan bodies.
+
+  Returns:
+    stats: [N, 2 * (3 + Cf)] interleaved as above; n_views: [N] float32.
+  """
+  _check_views('colors', colors, world2cam, intrinsics)
+  feat_intrinsics = geometry.scale_intrinsics(intrinsics, 1.0 / feature_stride)
+  points = points.astype(jnp.float32)
+  bias = mapping_bias.astype(jnp.float32)
+
+  def nearest(maps, world2cam_v, intrinsics_v):
+    height, width = maps.shape[:2]
+    uv, depth = geometry.project_points(points, world2cam_v, intrinsics_v)
+    pixel = jnp.round(uv)
+    u, v = pixel[:, 0], pixel[:, 1]
+    seen = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (depth > 0)
+    index = jnp.clip(v, 0, height - 1).astype(jnp.int32) * width + jnp.clip(u, 0, width - 1).astype(jnp.int32)
+    values = jnp.take(jnp.reshape(maps, (height * width, -1)), index, axis=0, mode='clip').astype(jnp.float32)
+    return values, seen
+
+  def view_values(view):
+    color_v, mapped_v, world2cam_v, intrinsics_v, feat_intrinsics_v = view
+    rgb, rgb_seen = nearest(color_v, world2cam_v, intrinsics_v)
+    feat, feat_seen = nearest(mapped_v, world2cam_v, feat_intrinsics_v)
+    values = jnp.concatenate([jnp.where(rgb_seen[:, None], rgb, 0.0), jnp.where(feat_seen[:, None], feat, bias)],
+                             axis=-1)
+    return values, feat_seen
+
+  views = (colors, mapped, world2cam, intrinsics, feat_intrinsics)
+  n_channels = 3 + mapped.shape[-1]
+
+  def sum_body(carry, view):
+    value_sum, count = carry
+    values, seen = view_values(view)
+    return (value_sum + values, count + seen.astype(jnp.float32)), None
+
+  n_points = points.shape[0]
+  value_sum, count = _scan_views(sum_body, (jnp.zeros((n_points, n_channels), jnp.float32),
+                                            jnp.zeros((n_points,), jnp.float32)), views, remat)
+  mean = value_sum / (count[:, None] + 1e-8)
+
+  def square_body(square_sum, view):
+    values, _ = view_values(view)
+    return square_sum + (values - mean) ** 2, None
+
+  square_sum = _scan_views(square_body, jnp.zeros((n_points, n_channels), jnp.float32), views, remat)
+  variance = jnp.where(count[:, None] > 0, square_sum / (count[:, None] + 1e-8), 1e6)
+  stats = jnp.stack([mean, jnp.exp(-variance)], axis=-1).reshape((n_points, 2 * n_channels))
+  return stats, count

@@ -260,3 +260,73 @@ def test_a_file_without_tensors_or_not_a_dict_is_refused(tmp_path):
   path.write_bytes(pickle.dumps({'a': 1}, protocol=2))
   with pytest.raises(torch_files.CheckpointFileError, match='legacy'):
     torch_files.read_state_dict(str(path))
+
+
+# ------------------------------------------------------------------------------- the composed model, :original
+
+def _scene_batch(data) -> dict:
+  """The fixture's real frames as this project's batch: padded uint8 RGB, intrinsics at image resolution scaled as
+  the original scales them (both rows by the height ratio 968 / 239), world2cam, the grid origin."""
+  images = data['scene_images']
+  padded = np.zeros((1, len(images), 240, 320, 3), np.uint8)
+  padded[0, :, :239] = images
+  intrinsics = data['scene_intrinsic'][:3, :3].astype(np.float64).copy()
+  intrinsics[:2] /= 968 / 239
+  views = len(images)
+  return {'images': jnp.asarray(padded),
+          'intrinsics': jnp.asarray(np.broadcast_to(intrinsics, (1, views, 3, 3)), jnp.float32),
+          'world2cam': jnp.asarray(data['scene_world2cam'][None]),
+          'origin': jnp.asarray(data['scene_origin'][None])}
+
+
+@pytest.fixture(scope='module')
+def original_outputs(converted):
+  from nerfdet_jax import train_lib  # pylint: disable=import-outside-toplevel
+  config = _scannet_config('original')
+  model = train_lib.create_model(config)
+  variables = {k: converted['variables'][k] for k in ('params', 'batch_stats')}
+  captured = {}
+
+  def grab_neck_input(next_fun, args, kwargs, context):
+    if context.module.name == 'neck' and context.method_name == '__call__':
+      captured['volume'] = args[0]
+    return next_fun(*args, **kwargs)
+
+  import flax.linen as nn  # pylint: disable=import-outside-toplevel
+  with nn.intercept_methods(grab_neck_input):
+    outputs = model.apply(variables, _scene_batch(converted['parity']), train=False)
+  outputs['volume'] = captured['volume']
+  return outputs
+
+
+@pytest.mark.slow
+def test_original_mode_lifts_what_the_original_lifts(original_outputs, converted):
+  data = converted['parity']
+  count = np.asarray(original_outputs['count'][0])
+  np.testing.assert_array_equal(count, data['scene_count'])
+  assert {0, 1, 2, 3} <= set(np.unique(count).astype(int))           # views that see nothing included
+  alpha = np.asarray(original_outputs['alpha'][0])
+  seen = data['scene_count'] > 0
+  _close(alpha[seen], data['scene_alpha'][seen])
+  assert ((alpha[seen] > 0.01) & (alpha[seen] < 0.99)).any()
+  volume = np.asarray(original_outputs['volume'][0]).reshape(-1, 256)[data['scene_index']]
+  _close(volume, data['scene_volume'].T)
+
+
+@pytest.mark.slow
+def test_original_mode_detects_what_the_original_detects(original_outputs, converted):
+  data = converted['parity']
+  index = data['scene_index']
+  for level in range(3):
+    ctr = np.asarray(original_outputs['ctr'][level][0])
+    reg = np.asarray(original_outputs['reg'][level][0])
+    cls = np.asarray(original_outputs['cls'][level][0])
+    if level == 0:
+      ctr, reg, cls = ctr.reshape(-1)[index], reg.reshape(-1, 6)[index], cls.reshape(-1, 18)[index]
+      _close(ctr, data['scene_ctr_0'][0])
+      _close(reg, data['scene_reg_0'].T)
+      _close(cls, data['scene_cls_0'].T)
+    else:
+      _close(ctr, data[f'scene_ctr_{level}'][0])
+      _close(reg, data[f'scene_reg_{level}'].transpose(1, 2, 3, 0))
+      _close(cls, data[f'scene_cls_{level}'].transpose(1, 2, 3, 0))

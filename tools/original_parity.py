@@ -114,7 +114,7 @@ class FPN(nn.Module):
     laterals = [conv(x) for conv, x in zip(self.lateral_convs, inputs)]
     for i in range(len(laterals) - 1, 0, -1):
       laterals[i - 1] = laterals[i - 1] + F.interpolate(laterals[i], size=laterals[i - 1].shape[2:], mode='nearest')
-    return self.fpn_convs[0](laterals[0])
+    return [self.fpn_convs[0](laterals[0])]
 
 
 class Shell(nn.Module):
@@ -137,10 +137,116 @@ class Shell(nn.Module):
     self.cov_mapping = nn.Sequential(nn.Conv3d(256, feature_dim // 2, 1))
     self.mapping = nn.Sequential(nn.Linear(256, feature_dim // 2))
     self.mapping_2d = nn.Sequential(nn.Conv2d(256, feature_dim // 2, 1))
+    # What `nerfdet.extract_feat` reads besides the modules (the released R50 config's values).
+    self.head_2d = None
+    self.n_voxels, self.voxel_size = [40, 40, 16], [.16, .16, .2]
+    self.nerf_mode, self.nerf_density, self.render_testing = 'image', True, False
+    self.aabb, self.near_far_range = ([-2.7, -2.7, -0.78], [3.7, 3.7, 1.78]), [0.2, 8.0]
+    self.N_samples, self.N_rand, self.nerf_sample_view = 64, 2048, 20
+    self.projector = ns.projection.Projector()
+    self._compute_projection = ns.nerfdet.nerfdet._compute_projection
 
 
 def _constant(key: str) -> bool:
   return key.endswith('num_batches_tracked') or key.endswith('.scales')
+
+
+MEAN = np.array([123.675, 116.28, 103.53])
+STD = np.array([58.395, 57.12, 57.375])
+SCENE = 'tests/data/scannet_real_mini/posed_images/scene0000_00'
+FRAMES = ('00000', '00011', '00102')
+
+
+def scannet_views():
+  """The real frames resized as the original's pipeline does (keep ratio to 320 x 239, bilinear), their poses in
+  the axis-aligned frame and the colour intrinsic, plus a view that sees no voxel (frame 00000 turned around) and
+  one more (frame 00011's image 0.3 m aside), so that voxels are seen by 0 to 3 views."""
+  import cv2  # pylint: disable=import-outside-toplevel
+  align = np.load('tests/data/scannet_real_mini/scannet_instance_data/scene0000_00_axis_align_matrix.npy')
+  intrinsic = np.loadtxt(os.path.join(SCENE, 'intrinsic.txt'))
+  images, cam2world = [], []
+  for frame in FRAMES:
+    bgr = cv2.imread(os.path.join(SCENE, frame + '.jpg'))
+    images.append(cv2.cvtColor(cv2.resize(bgr, (320, 239), interpolation=cv2.INTER_LINEAR), cv2.COLOR_BGR2RGB))
+    cam2world.append(align @ np.loadtxt(os.path.join(SCENE, frame + '.txt')))
+  away = cam2world[0].copy()
+  away[:3, :3] = away[:3, :3] @ np.diag([-1.0, 1.0, -1.0])     # rotated 180 degrees about the camera's y axis
+  images.append(images[0][::-1].copy())
+  cam2world.append(away)
+  aside = cam2world[1].copy()
+  aside[:3, 3] += np.array([0.3, -0.2, 0.0])
+  images.append(images[1][:, ::-1].copy())
+  cam2world.append(aside)
+  return np.stack(images), np.stack(cam2world), intrinsic
+
+
+def extract_feat_case(shell, ns, data):
+  """The original's `extract_feat` (test mode) on the real frames: the lifted volume (captured at the 3D neck's
+  input), the view counts, the voxel opacity (captured at the G-MLP's density), the head's outputs per level; and
+  `render_rays_func` on fixed rays of a target camera (deterministic samples): colour, depth, ray mask."""
+  images, cam2world, intrinsic = scannet_views()
+  world2cam = np.linalg.inv(cam2world).astype(np.float32)
+  padded = np.zeros((len(images), 240, 320, 3), np.float32)
+  normalized = (images.astype(np.float32) - MEAN.astype(np.float32)) * (1.0 / STD).astype(np.float32)
+  padded[:, :239] = normalized
+  denorm = np.floor(np.clip(padded * STD.astype(np.float32) + MEAN.astype(np.float32), 0, 255))[..., ::-1] / 255.0
+  origin = np.array([-2.6, -2.6, 0.5], np.float32)          # where frames 00000 and 00011 overlap
+  img_meta = dict(lidar2img=dict(intrinsic=intrinsic.astype(np.float32), extrinsic=list(world2cam), origin=origin),
+                  ori_shape=(968, 1296, 3), img_shape=(239, 320, 3), pad_shape=(240, 320, 3))
+  img = torch.from_numpy(padded.transpose(0, 3, 1, 2)[None].copy())
+  denorm_t = torch.from_numpy(denorm.transpose(0, 3, 1, 2)[None].astype(np.float32).copy())
+  captured = {}
+  query_density = shell.nerf_mlp.query_density
+
+  def record_density(x, features=None):
+    captured['density'] = query_density(x, features)
+    return captured['density']
+
+  shell.nerf_mlp.query_density = record_density
+  hook = shell.neck_3d.register_forward_pre_hook(lambda module, args: captured.setdefault('volume', args[0]))
+  empty = torch.zeros(1, 1, 3)
+  ray_batch = dict(ray_o=empty, ray_d=empty, gt_rgb=empty, gt_depth=[], nerf_sizes=None, denorm_images=denorm_t)
+  levels, valids, _, _, _ = ns.nerfdet.nerfdet.extract_feat(shell, img, [img_meta], 'test', ray_batch=ray_batch)
+  hook.remove()
+  del shell.nerf_mlp.query_density
+  centerness, distances, logits = shell.bbox_head(levels)
+  data['scene_images'], data['scene_intrinsic'] = images, intrinsic.astype(np.float32)
+  data['scene_world2cam'], data['scene_origin'] = world2cam, origin
+  # The fixture keeps the 256-channel volume and the finest level's outputs at 2048 fixed voxels (flat x-major
+  # indices into the 40 x 40 x 16 grid), everything else whole.
+  index = np.sort(np.random.default_rng(1).choice(40 * 40 * 16, 2048, replace=False))
+  data['scene_index'] = index
+  data['scene_volume'] = captured['volume'][0].reshape(256, -1)[:, index].numpy()
+  data['scene_count'] = valids[0, 0].numpy().astype(np.float32)  # [40, 40, 16]
+  data['scene_alpha'] = (1 - torch.exp(-captured['density'])).reshape(40, 40, 16).numpy()
+  for level in range(3):
+    keep = (lambda x: x.reshape(x.shape[0], -1)[:, index]) if level == 0 else (lambda x: x)
+    data[f'scene_ctr_{level}'] = keep(centerness[level][0].numpy())
+    data[f'scene_reg_{level}'] = keep(distances[level][0].numpy())
+    data[f'scene_cls_{level}'] = keep(logits[level][0].numpy())
+
+  # Rays: a target camera between frames 00000 and 00011, every 8th pixel of the margin-10 crop.
+  target = cam2world[1].copy()
+  target[:3, 3] = 0.5 * (cam2world[0][:3, 3] + cam2world[1][:3, 3])
+  k = intrinsic.copy()
+  k[:2] /= 968 / 239
+  px, py = np.meshgrid(np.arange(10, 310, 8, dtype=np.float32), np.arange(10, 230, 8, dtype=np.float32))
+  camera = np.stack([(px + 0.5 - k[0, 2]) / k[0, 0], (py + 0.5 - k[1, 2]) / k[1, 1], np.ones_like(px)], -1)
+  directions = (camera.reshape(-1, 3) @ target[:3, :3].T).astype(np.float32)
+  origins = np.repeat(target[None, :3, 3], len(directions), 0).astype(np.float32)
+  p2 = shell.neck(shell.backbone(img[0]))[0][:, :, :59, :80]
+  mapped = shell.mapping(p2.permute(0, 2, 3, 1)).permute(0, 3, 1, 2).contiguous()
+  out = ns.render_ray.render_rays_func(
+      torch.from_numpy(origins), torch.from_numpy(directions), None, None, mapped, denorm_t[0], shell.aabb,
+      shell.near_far_range, 64, 2048, shell.nerf_mlp, img_meta, shell.projector, 'image', 20, det=True,
+      is_train=False)['outputs_coarse']
+  data['ray_target_cam2world'], data['ray_pixels'] = target.astype(np.float32), np.stack([px, py], -1).reshape(-1, 2)
+  data['ray_origins'], data['ray_directions'] = origins, directions
+  data['ray_rgb'], data['ray_depth'] = out['rgb'].numpy(), out['depth'].numpy()
+  data['ray_mask'] = out['mask'].numpy()
+  print(f"scene: voxels seen by 0/1/2/3/4 views: {[int((data['scene_count'] == i).sum()) for i in range(5)]}, alpha "
+        f"{data['scene_alpha'].min():.3f}-{data['scene_alpha'].max():.3f}; rays in the loss: {out['mask'].sum()} of "
+        f"{len(origins)}")
 
 
 def write_torch_files(out: str) -> None:
@@ -181,7 +287,7 @@ def main():
   rng = np.random.default_rng(0)
   data = {}
   data['image'] = rng.standard_normal((2, 3, 64, 96)).astype(np.float32)
-  data['p2'] = shell.neck(shell.backbone(torch.from_numpy(data['image']))).numpy()
+  data['p2'] = shell.neck(shell.backbone(torch.from_numpy(data['image'])))[0].numpy()
   data['volume'] = rng.standard_normal((1, 256, 16, 8, 8)).astype(np.float32)
   levels = shell.neck_3d(torch.from_numpy(data['volume']))
   centerness, distances, logits = shell.bbox_head(levels)
@@ -199,6 +305,7 @@ def main():
   data['rgb'], data['sigma'] = rgb.numpy(), sigma.numpy()[:, 0]
   data['raw_sigma'] = shell.nerf_mlp.mlp.query_density(shell.nerf_mlp.posi_encoder(
       torch.from_numpy(data['points'])), torch.from_numpy(data['stats'])).numpy()[:, 0]
+  extract_feat_case(shell, ns, data)
   for key, value in state.items():
     if key.endswith('.scales'):
       data['buffer:' + key] = value.numpy()

@@ -41,6 +41,47 @@ def normalize_images(images: jax.Array) -> jax.Array:
   return (images.astype(jnp.float32) - mean) / std
 
 
+def unpadded_hw(config: ml_collections.ConfigDict) -> tuple[int, int]:
+  """The frames' size before padding that the original's computation refers to (config.model.original.image_hw,
+  or data.image_size when that is (0, 0))."""
+  hw = tuple(int(s) for s in config.model.original.image_hw)
+  size = tuple(int(s) for s in config.data.image_size)
+  if hw == (0, 0):
+    return size
+  if not (0 < hw[0] <= size[0] and 0 < hw[1] <= size[1]):
+    raise ValueError(f'config.model.original.image_hw={hw} must fit inside data.image_size={size} (it is the '
+                     'resized frame before padding), or be (0, 0).')
+  return hw
+
+
+def bgr_round_trip(images: jax.Array) -> jax.Array:
+  """uint8 RGB [..., 3] -> the original's NeRF colours: `imdenormalize(to_bgr=True).astype(uint8) / 255` of the
+  normalised image, i.e. (x - mean) / std * std + mean in float32 truncated to an integer (a value a rounding
+  error below an integer becomes the integer below), in BGR order, / 255."""
+  mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+  std = jnp.asarray(IMAGENET_STD, jnp.float32)
+  return jnp.floor(jnp.clip(normalize_images(images) * std + mean, 0.0, 255.0))[..., ::-1] / 255.0
+
+
+def original_inputs(images: jax.Array, hw: tuple[int, int], zero_padding: bool, bgr_colors: bool
+                    ) -> tuple[jax.Array, jax.Array]:
+  """(backbone input, NeRF colours) from uint8 RGB images [..., H, W, 3].
+
+  The backbone input is the ImageNet-normalised image, zero outside the top-left `hw` with `zero_padding` (the
+  original normalises, then pads). The colours are RGB / 255, or with `bgr_colors` the original's
+  (`bgr_round_trip`), whose padding (a normalised 0) denormalises to the mean colour.
+  """
+  normalized = normalize_images(images)
+  colors = bgr_round_trip(images) if bgr_colors else images.astype(jnp.float32) / 255.0
+  if zero_padding:
+    inside = jnp.zeros(images.shape[-3:-1], bool).at[:hw[0], :hw[1]].set(True)[:, :, None]
+    normalized = jnp.where(inside, normalized, 0.0)
+    if bgr_colors:
+      padding = jnp.floor(jnp.asarray(IMAGENET_MEAN[::-1], jnp.float32)) / 255.0
+      colors = jnp.where(inside, colors, padding)
+  return normalized, colors
+
+
 def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
   """x in the forward pass; its cotangent multiplied by `scale` in the backward pass (0: stop_gradient)."""
   scale = float(scale)
@@ -96,7 +137,10 @@ class NeRFDet(nn.Module):
     # ---- 2D: ResNet + FPN P2 on every source view.
     backbone = resnet.ResNet(depth=m.backbone.depth, frozen_stages=m.backbone.frozen_stages,
                              norm_eval=m.backbone.norm_eval, dtype=dtype, name='backbone')
-    stages = backbone(normalize_images(images.reshape((-1,) + images.shape[2:])), train=train)
+    original = m.original
+    hw = unpadded_hw(cfg)
+    normalized, colors = original_inputs(images, hw, original.zero_padding, original.bgr_colors)
+    stages = backbone(normalized.reshape((-1,) + images.shape[2:]), train=train)
     p2 = fpn_lib.FPN(out_channels=m.fpn_channels, dtype=dtype, name='fpn')(stages)
     feat_h, feat_w = p2.shape[1:3]
     if (feat_h, feat_w) != (-(-height // stride), -(-width // stride)):
@@ -109,14 +153,17 @@ class NeRFDet(nn.Module):
     feat_intrinsics = geometry.scale_intrinsics(intrinsics, 1.0 / stride)
     points = jax.vmap(lambda o: geometry.voxel_points(o, m.n_voxels, m.voxel_size))(batch['origin'])
     lift = lambda f, w, k, p: lifting.lift_views(f, w, k, p, remat=m.lift_remat)
-    volume, count = jax.vmap(lift)(p2, world2cam, feat_intrinsics, points)
+    # The original lifts from P2 sliced to the unpadded image (59 of the 60 rows of a 239-row frame).
+    lifted_p2 = p2[:, :, :hw[0] // stride, :hw[1] // stride] if original.unpadded_lifting else p2
+    volume, count = jax.vmap(lift)(lifted_p2, world2cam, feat_intrinsics, points)
 
     outputs: dict[str, Any] = {'count': count}
     field_fn = density_fn = None
     if self.uses_gmlp():
       # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
-      mapped = nn.Dense(n.feature_channels, name='mapping')(scaled_gradient(p2, n.feature_grad_scale))
-      rgb01 = images.astype(jnp.float32) / 255.0
+      mapping = nn.Dense(n.feature_channels, name='mapping')
+      mapped = mapping(scaled_gradient(p2, n.feature_grad_scale))
+      rgb01 = colors
       # One submodule, one parameter tree for both paths (the voxel opacity and the rays), which apply the tree
       # as a pure function (jax.vmap / lax.map accept it, a bound module they do not). The colour layers exist
       # only with the NeRF branch.
@@ -127,9 +174,20 @@ class NeRFDet(nn.Module):
 
     if m.use_opacity:
       voxel_spacing = float(sum(m.voxel_size) / len(m.voxel_size)) if n.alpha_spacing else None
-      opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride,
-                                                             variance_scale=n.variance_scale,
-                                                             spacing=voxel_spacing)[0]
+      if original.voxel_statistics:
+        bias = mapping.variables['params']['bias']
+        unpadded = lambda x, s: x[:, :hw[0] // s, :hw[1] // s]
+
+        def opacity(p, im, f, w, k):
+          flat = jnp.reshape(p, (-1, 3))
+          stats, _ = lifting.original_voxel_statistics(flat, unpadded(im, 1), unpadded(f, stride), bias, w, k,
+                                                       stride, remat=m.lift_remat)
+          sigma = density_fn(flat, stats) * (1.0 if voxel_spacing is None else voxel_spacing)
+          return jnp.reshape(-jnp.expm1(-sigma), p.shape[:-1])
+      else:
+        opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride,
+                                                               variance_scale=n.variance_scale,
+                                                               spacing=voxel_spacing)[0]
       alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics)
       outputs['alpha'] = alpha
       # The detection loss's gradient reaches the G-MLP through alpha scaled (0: not at all).
@@ -187,8 +245,10 @@ class NeRFDet(nn.Module):
       # at the drawn pixels for the logs.
       rays = rendering.draw_rays(ray_key, t_images, t_intr, t_w2c, n.n_rays, n.margin,
                                  t_depth if use_depth else None)
-      rays['depth'] = t_depth[rays['view'], rays['pixels'][:, 1].astype(jnp.int32),
-                              rays['pixels'][:, 0].astype(jnp.int32)]
+      row, column = rays['pixels'][:, 1].astype(jnp.int32), rays['pixels'][:, 0].astype(jnp.int32)
+      rays['depth'] = t_depth[rays['view'], row, column]
+      if self.config.model.original.bgr_colors:
+        rays['rgb'] = bgr_round_trip(t_images[rays['view'], row, column])
       num_rays = rays['origins'].shape[0]
       fine_u = None
       if train:
