@@ -94,6 +94,14 @@ def base_config() -> ml_collections.ConfigDict:
                                         # original_voxel_statistics): nearest pixel, the `mapping` bias of views
                                         # that miss in the mean, variance over all views, 1e6 where unseen,
                                         # mean / exp(-var) interleaved per channel
+  o.ray_statistics = False              # the ray samples' G-MLP input as the original (lifting.
+                                        # original_ray_statistics): coordinates normalised by image_hw on the
+                                        # padded image and on the sliced feature map, zero padding, variance over
+                                        # all views
+  o.ray_pixel_offset = False            # rays through (u + 0.5, v + 0.5) of the integer pixel whose colour they
+                                        # are compared with (here: through the pixel centre)
+  o.batch_depth_clamp = False           # rendered depth clamped to the sample range of the whole ray batch (here:
+                                        # of each ray; they differ only with jittered training samples)
 
   # ------------------------------------------------------------------ NeRF branch / shared G-MLP
   c.nerf = n = ml_collections.ConfigDict()
@@ -224,6 +232,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     apply_common_variant(c, 'nerf_original')
     o = c.model.original
     o.zero_padding = o.bgr_colors = o.unpadded_lifting = o.voxel_statistics = True
+    o.ray_statistics = o.ray_pixel_offset = o.batch_depth_clamp = True
     if c.data.name == 'scannet_multiview':
       # ScanNet's 1296 x 968 colour frames resized with the keep-ratio rule (320 x 239 at the low-res size).
       height, width = c.data.image_size

@@ -308,3 +308,95 @@ def original_voxel_statistics(points: Array, colors: Array, mapped: Array, mappi
   variance = jnp.where(count[:, None] > 0, square_sum / (count[:, None] + 1e-8), 1e6)
   stats = jnp.stack([mean, jnp.exp(-variance)], axis=-1).reshape((n_points, 2 * n_channels))
   return stats, count
+
+
+def bilinear_sample_zeros(image: Array, xy: Array) -> Array:
+  """Bilinear sample at continuous pixel coordinates with zero padding: each of the four taps that falls outside
+  the map contributes 0 (grid_sample(align_corners=True, padding_mode='zeros') in pixel units).
+
+  Args:
+    image: [h, w, C]; xy: [N, 2] (column, row) pixel coordinates.
+
+  Returns:
+    [N, C] float32.
+  """
+  height, width, channels = image.shape
+  flat = jnp.reshape(image, (height * width, channels))
+  x, y = xy[:, 0], xy[:, 1]
+  x0, y0 = jnp.floor(x), jnp.floor(y)
+  fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+
+  def tap(column, row):
+    inside = (column >= 0) & (column <= width - 1) & (row >= 0) & (row <= height - 1)
+    index = jnp.clip(row, 0, height - 1).astype(jnp.int32) * width + jnp.clip(column, 0, width - 1).astype(jnp.int32)
+    values = jnp.take(flat, index, axis=0, mode='clip').astype(jnp.float32)
+    return jnp.where(inside[:, None], values, 0.0)
+
+  return ((tap(x0, y0) * (1.0 - fx) + tap(x0 + 1, y0) * fx) * (1.0 - fy)
+          + (tap(x0, y0 + 1) * (1.0 - fx) + tap(x0 + 1, y0 + 1) * fx) * fy)
+
+
+def original_ray_statistics(points: Array, colors: Array, mapped: Array, world2cam: Array, intrinsics: Array,
+                            image_hw: tuple[int, int], *, remat: bool = True) -> tuple[Array, Array]:
+  """The G-MLP input at ray samples exactly as the original computes it (`config.model.original.ray_statistics`).
+
+  Each point is projected at image resolution, u = x / max(z, 1e-8) (clamped to +-1e6), and normalised by the
+  UNPADDED image size (H, W) = `image_hw`, 2 u / (W - 1) - 1, 2 v / (H - 1) - 1, as the original's projector does;
+  those coordinates then index the padded colour map and the (sliced) feature map alike, bilinearly with zero
+  padding (so the colour is read at row v (H_map - 1) / (H - 1) and the features at (u (w - 1) / (W - 1),
+  v (h - 1) / (H - 1)), not at (u, v) / stride). A view observes the point if 0 <= u <= W - 1, 0 <= v <= H - 1 and
+  z > 0; with n such views,
+    mean = sum over observing views / (n + 1e-8),  var = sum over ALL views of (x - mean)^2 / (n + 1e-8),
+  where a view that does not observe the point contributes whatever it sampled (0 outside the maps). The
+  statistics are [mean(3 + Cf), exp(-var)(3 + Cf)] (not interleaved: the original's ray path differs from its voxel
+  path here).
+
+  Args:
+    points: [N, 3] world metres.
+    colors: [V, H', W', 3] the source colours (padded; the original's BGR round trip).
+    mapped: [V, h, w, Cf] the `mapping` of P2, sliced as the original slices it (image_hw // stride).
+    world2cam: [V, 4, 4]; intrinsics: [V, 3, 3] at image resolution.
+    image_hw: the unpadded image size the original normalises with.
+    remat: checkpoint the per-view scan bodies.
+
+  Returns:
+    stats: [N, 2 * (3 + Cf)]; n_views: [N] float32.
+  """
+  _check_views('colors', colors, world2cam, intrinsics)
+  height, width = (float(s) for s in image_hw)
+  color_scale = jnp.asarray([(colors.shape[2] - 1) / (width - 1), (colors.shape[1] - 1) / (height - 1)])
+  feature_scale = jnp.asarray([(mapped.shape[2] - 1) / (width - 1), (mapped.shape[1] - 1) / (height - 1)])
+  points = points.astype(jnp.float32)
+  homogeneous = jnp.concatenate([points, jnp.ones_like(points[:, :1])], axis=-1)
+
+  def view_values(view):
+    color_v, mapped_v, world2cam_v, intrinsics_v = view
+    projection = intrinsics_v @ world2cam_v[:3]
+    camera = homogeneous @ projection.T
+    uv = jnp.clip(camera[:, :2] / jnp.maximum(camera[:, 2:3], 1e-8), -1e6, 1e6)
+    observed = ((uv[:, 0] >= 0) & (uv[:, 0] <= width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= height - 1)
+                & (camera[:, 2] > 0))
+    values = jnp.concatenate([bilinear_sample_zeros(color_v, uv * color_scale),
+                              bilinear_sample_zeros(mapped_v, uv * feature_scale)], axis=-1)
+    return values, observed.astype(jnp.float32)
+
+  views = (colors, mapped, world2cam, intrinsics)
+  n_channels = 3 + mapped.shape[-1]
+  n_points = points.shape[0]
+
+  def sum_body(carry, view):
+    value_sum, count = carry
+    values, observed = view_values(view)
+    return (value_sum + values * observed[:, None], count + observed), None
+
+  value_sum, count = _scan_views(sum_body, (jnp.zeros((n_points, n_channels), jnp.float32),
+                                            jnp.zeros((n_points,), jnp.float32)), views, remat)
+  mean = value_sum / (count[:, None] + 1e-8)
+
+  def square_body(square_sum, view):
+    values, _ = view_values(view)
+    return square_sum + (values - mean) ** 2, None
+
+  square_sum = _scan_views(square_body, jnp.zeros((n_points, n_channels), jnp.float32), views, remat)
+  stats = jnp.concatenate([mean, jnp.exp(-square_sum / (count[:, None] + 1e-8))], axis=-1)
+  return stats, count

@@ -17,6 +17,7 @@ from nerfdet_jax import rendering
 from nerfdet_jax import visualize as vis
 from nerfdet_jax.data import pipeline
 from nerfdet_jax.models import gmlp as gmlp_lib
+from nerfdet_jax.models import nerfdet
 
 
 NVS_PROTOCOLS = ('heldout', 'nearest')
@@ -40,7 +41,7 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
         fields['images'][0], fields['features'][0], fields['world2cam'][0], fields['intrinsics'][0],
         config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale, spacing=n.alpha_spacing,
-        n_importance=n.n_importance)
+        n_importance=n.n_importance, **nerfdet.ray_options(config))
 
   return jax.jit(render)
 

@@ -61,7 +61,8 @@ def sample_spacing(t: Array, direction: Array) -> Array:
   return steps * jnp.linalg.norm(direction.astype(jnp.float32))
 
 
-def volume_render(sigma: Array, rgb: Array, t: Array, deltas: Array | None = None) -> dict[str, Array]:
+def volume_render(sigma: Array, rgb: Array, t: Array, deltas: Array | None = None,
+                  depth_bounds: tuple[Array, Array] | None = None) -> dict[str, Array]:
   """Alpha compositing along ONE ray.
 
   alpha_i = 1 - exp(-sigma_i delta_i); T_i = prod_{j<i} (1 - alpha_j + 1e-10), T_0 = 1; w_i = alpha_i T_i. With
@@ -74,10 +75,11 @@ def volume_render(sigma: Array, rgb: Array, t: Array, deltas: Array | None = Non
     rgb: [S, 3] colours.
     t: [S] sample depths along the ray, metres (camera z).
     deltas: [S] metres of path each sample stands for (`sample_spacing`), or None.
+    depth_bounds: (low, high) to clamp the depth to instead of this ray's [min t, max t] (the original clamps to
+      the range of the whole ray batch: `render_rays(batch_depth_clamp=True)`).
 
   Returns:
-    dict(rgb [3] = sum w c, depth [] = sum w t / (sum w + 1e-8) clamped to [min t, max t] of this ray (the
-    original clamps to the range of the whole ray batch), weights [S], opacity [] = sum w).
+    dict(rgb [3] = sum w c, depth [] = sum w t / (sum w + 1e-8) clamped, weights [S], opacity [] = sum w).
   """
   optical = sigma.astype(jnp.float32)
   if deltas is not None:
@@ -88,7 +90,8 @@ def volume_render(sigma: Array, rgb: Array, t: Array, deltas: Array | None = Non
   weights = alpha * jnp.exp(log_transmittance)
   opacity = jnp.sum(weights)
   depth = jnp.sum(weights * t) / (opacity + 1e-8)
-  depth = jnp.clip(depth, jnp.min(t), jnp.max(t))
+  low, high = (jnp.min(t), jnp.max(t)) if depth_bounds is None else depth_bounds
+  depth = jnp.clip(depth, low, high)
   return dict(rgb=jnp.sum(weights[:, None] * rgb.astype(jnp.float32), axis=0), depth=depth, weights=weights,
               opacity=opacity)
 
@@ -120,14 +123,15 @@ def stratified_samples(rng: Array | None, n_samples: int, near: float, far: floa
 
 
 def draw_rays(rng: Array, target_images: Array, target_intrinsics: Array, target_world2cam: Array, n_rays: int,
-              margin: int, target_depth: Array | None = None) -> dict[str, Array]:
+              margin: int, target_depth: Array | None = None, pixel_offset: float = 0.0) -> dict[str, Array]:
   """Draws training rays from the pixels of all target views pooled, without replacement, on device.
 
   Candidate pixels have u in [margin, W - margin) and v in [margin, H - margin); with `target_depth` only those
   with depth > 0. The draw takes the `n_rays` candidates with the largest iid uniform keys (a uniformly random
   subset). If fewer than `n_rays` candidates are valid, the valid ones are repeated in their random order to fill
   the batch (so each is used about equally often); `valid` is False only when no pixel at all has depth > 0.
-  The ray goes through the pixel centre (integer coordinates; the original's +0.5 is dropped).
+  The ray goes through the pixel centre (integer coordinates), or `pixel_offset` beyond it (the original's 0.5:
+  `config.model.original.ray_pixel_offset`); the colour and depth are those at the integer pixel either way.
 
   Args:
     rng: a jax.random key.
@@ -180,8 +184,8 @@ def draw_rays(rng: Array, target_images: Array, target_intrinsics: Array, target
     depth = jnp.zeros((n_rays,), jnp.float32)
     valid = jnp.ones((n_rays,), bool)
   cam2world = geometry.invert_rigid(jnp.asarray(target_world2cam, jnp.float32))[view]
-  origins, directions = jax.vmap(geometry.pixel_rays)(pixels, jnp.asarray(target_intrinsics, jnp.float32)[view],
-                                                      cam2world)
+  origins, directions = jax.vmap(geometry.pixel_rays)(pixels + pixel_offset,
+                                                      jnp.asarray(target_intrinsics, jnp.float32)[view], cam2world)
   return dict(origins=origins, directions=directions, rgb=rgb, depth=depth, pixels=pixels, view=view,
               valid=valid)
 
@@ -219,7 +223,8 @@ def importance_grid(n_samples: int) -> Array:
 def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, images: Array, features: Array,
                world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
                min_observed_samples: int = 9, *, variance_scale: float = 1.0, spacing: bool = False,
-               fine_u: Array | None = None, remat: bool = True) -> dict[str, Array]:
+               fine_u: Array | None = None, original_hw: Sequence[int] | None = None,
+               depth_bounds: tuple[Array, Array] | None = None, remat: bool = True) -> dict[str, Array]:
   """Renders ONE ray from the source views: view statistics at its samples -> field -> volume rendering.
 
   With `fine_u` (coarse-to-fine, one shared field as the original's unused fine pass would have it), the coarse
@@ -242,6 +247,9 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     spacing: alpha = 1 - exp(-sigma delta) with the samples' spacing in metres (`sample_spacing`); False: the
       original's 1 - exp(-sigma).
     fine_u: [Sf] in [0, 1) (`importance_grid` at evaluation, sorted uniform draws in training), or None.
+    original_hw: the unpadded image size: the statistics are then the original's
+      (`lifting.original_ray_statistics`; `features` sliced to original_hw // stride, `variance_scale` unused).
+    depth_bounds: as `volume_render`.
 
   Returns:
     dict(rgb [3], depth [], opacity [], weights [S (+ Sf)], observed [S] bool, valid [] bool) and, with
@@ -250,13 +258,17 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
   """
   def statistics(ts):
     points = origin[None, :] + ts[:, None] * direction[None, :]
-    stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, feature_stride,
-                                             variance_scale=variance_scale, remat=remat)
+    if original_hw is not None:
+      stats, n_views = lifting.original_ray_statistics(points, images, features, world2cam, intrinsics,
+                                                       tuple(original_hw), remat=remat)
+    else:
+      stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, feature_stride,
+                                               variance_scale=variance_scale, remat=remat)
     return points, stats, n_views
 
   def composite(ts, points, stats):
     sigma, rgb = field_fn(points, stats, direction)
-    return volume_render(sigma, rgb, ts, sample_spacing(ts, direction) if spacing else None)
+    return volume_render(sigma, rgb, ts, sample_spacing(ts, direction) if spacing else None, depth_bounds)
 
   points, stats, n_views = statistics(t)
   out = composite(t, points, stats)
@@ -278,7 +290,8 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
 def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, images: Array, features: Array,
                 world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
                 min_observed_samples: int = 9, *, variance_scale: float = 1.0, spacing: bool = False,
-                fine_u: Array | None = None, remat: bool = True) -> dict[str, Array]:
+                fine_u: Array | None = None, original_hw: Sequence[int] | None = None,
+                batch_depth_clamp: bool = False, remat: bool = True) -> dict[str, Array]:
   """`render_ray` vmapped over rays (the source views are shared, not copied per ray).
 
   `field_fn` must be a pure function of arrays so that vmap applies; close it over the parameters:
@@ -290,15 +303,18 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
     origins, directions: [R, 3].
     t: [R, S] (one row per ray, e.g. stratified) or [S] (shared).
     fine_u: [R, Sf], [Sf] (shared) or None.
+    batch_depth_clamp: clamp every ray's depth to the range of all rays' samples (the original) instead of its own.
     the rest: as `render_ray`.
 
   Returns:
     dict(rgb [R, 3], depth [R], opacity [R], weights [R, S], observed [R, S] bool, valid [R] bool).
   """
+  bounds = (jnp.min(t), jnp.max(t)) if batch_depth_clamp else None
+
   def one_ray(origin, direction, ray_t, ray_u):
     return render_ray(field_fn, origin, direction, ray_t, images, features, world2cam, intrinsics,
                       feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
-                      spacing=spacing, fine_u=ray_u, remat=remat)
+                      spacing=spacing, fine_u=ray_u, original_hw=original_hw, depth_bounds=bounds, remat=remat)
 
   u_axis = None if fine_u is None or fine_u.ndim == 1 else 0
   return jax.vmap(one_ray, in_axes=(0, 0, 0 if t.ndim == 2 else None, u_axis))(origins, directions, t, fine_u)
@@ -308,7 +324,8 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
                  far: float, n_samples: int, images: Array, features: Array, source_world2cam: Array,
                  source_intrinsics: Array, feature_stride: float, chunk: int, margin: int = 0,
                  min_views: int = 2, min_observed_samples: int = 9, *, variance_scale: float = 1.0,
-                 spacing: bool = False, n_importance: int = 0) -> dict[str, Array]:
+                 spacing: bool = False, n_importance: int = 0, original_hw: Sequence[int] | None = None,
+                 pixel_offset: float = 0.0) -> dict[str, Array]:
   """Renders every pixel of one (target) view with deterministic samples, `chunk` rays at a time.
 
   Rays go through the pixel centres of the margin-cropped image (u in [margin, W - margin), v likewise); chunks
@@ -326,6 +343,8 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
     margin: pixels cropped at each border.
     min_views, min_observed_samples, variance_scale, spacing: as `render_ray`.
     n_importance: fine samples per ray on `importance_grid` (0: the coarse samples only).
+    original_hw: as `render_ray`.
+    pixel_offset: added to the pixel coordinates of the rays (the original's 0.5).
 
   Returns:
     dict(rgb [H', W', 3], depth [H', W'], opacity [H', W'], valid [H', W'] bool), H' = H - 2 margin, W' likewise.
@@ -338,14 +357,14 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
                                jnp.arange(margin, width - margin, dtype=jnp.float32), indexing='ij')
   pixels = jnp.stack([columns, rows], axis=-1).reshape(-1, 2)
   cam2world = geometry.invert_rigid(jnp.asarray(world2cam, jnp.float32))
-  origins, directions = geometry.pixel_rays(pixels, jnp.asarray(intrinsics, jnp.float32), cam2world)
+  origins, directions = geometry.pixel_rays(pixels + pixel_offset, jnp.asarray(intrinsics, jnp.float32), cam2world)
   t = stratified_samples(None, n_samples, near, far)
   fine_u = importance_grid(n_importance) if n_importance > 0 else None
 
   def one_ray(ray):
     out = render_ray(field_fn, ray[0], ray[1], t, images, features, source_world2cam, source_intrinsics,
                      feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
-                     spacing=spacing, fine_u=fine_u)
+                     spacing=spacing, fine_u=fine_u, original_hw=original_hw)
     return {key: out[key] for key in ('rgb', 'depth', 'opacity', 'valid')}
 
   out = jax.lax.map(one_ray, (origins, directions), batch_size=chunk)

@@ -8,6 +8,7 @@ them, and our modules must compute the same outputs. The reader `torch_files` is
 torch.save and on hand-made bad files.
 """
 
+import functools
 import json
 import os
 import pickle
@@ -294,8 +295,9 @@ def original_outputs(converted):
 
   import flax.linen as nn  # pylint: disable=import-outside-toplevel
   with nn.intercept_methods(grab_neck_input):
-    outputs = model.apply(variables, _scene_batch(converted['parity']), train=False)
+    outputs = model.apply(variables, _scene_batch(converted['parity']), train=False, return_fields=True)
   outputs['volume'] = captured['volume']
+  outputs['config'] = config
   return outputs
 
 
@@ -330,3 +332,33 @@ def test_original_mode_detects_what_the_original_detects(original_outputs, conve
       _close(ctr, data[f'scene_ctr_{level}'][0])
       _close(reg, data[f'scene_reg_{level}'].transpose(1, 2, 3, 0))
       _close(cls, data[f'scene_cls_{level}'].transpose(1, 2, 3, 0))
+
+
+@pytest.mark.slow
+def test_original_mode_renders_what_the_original_renders(original_outputs, converted):
+  from nerfdet_jax import geometry  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax import rendering  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax.models import nerfdet  # pylint: disable=import-outside-toplevel
+  data, config = converted['parity'], original_outputs['config']
+  fields = original_outputs['fields']
+  options = nerfdet.ray_options(config)
+  assert options == {'original_hw': (239, 320), 'pixel_offset': 0.5}
+  # The rays: the original's directions go through (u + 0.5, v + 0.5) of the integer pixels.
+  intrinsics = data['scene_intrinsic'][:3, :3].astype(np.float64).copy()
+  intrinsics[:2] /= 968 / 239
+  origins, directions = geometry.pixel_rays(jnp.asarray(data['ray_pixels']) + options['pixel_offset'],
+                                            jnp.asarray(intrinsics, jnp.float32),
+                                            jnp.asarray(data['ray_target_cam2world']))
+  _close(directions, data['ray_directions'], rtol=1e-5)
+  _close(origins, data['ray_origins'], rtol=1e-6)
+  field_fn = functools.partial(gmlp_lib.field_fn, gmlp_lib.from_config(config.nerf), fields['gmlp'])
+  t = rendering.stratified_samples(None, config.nerf.n_samples, config.nerf.near, config.nerf.far)
+  out = rendering.render_rays(field_fn, jnp.asarray(data['ray_origins']), jnp.asarray(data['ray_directions']), t,
+                              fields['images'][0], fields['features'][0], fields['world2cam'][0],
+                              fields['intrinsics'][0], config.model.feature_stride,
+                              min_views=config.nerf.min_views, min_observed_samples=config.nerf.min_observed_samples,
+                              original_hw=options['original_hw'])
+  np.testing.assert_array_equal(np.asarray(out['valid']), data['ray_mask'])
+  assert 0 < data['ray_mask'].sum() < len(data['ray_mask'])            # rays in and out of the loss
+  _close(out['rgb'], data['ray_rgb'])
+  _close(out['depth'], data['ray_depth'])

@@ -6,22 +6,29 @@ The original's outputs and seeded weights are those of tests/data/original_parit
 weights are converted with `nerfdet_jax.convert` and the model runs on the fixture's real ScanNet frames with
 `configs/scannet.py:original`, with each of its switches turned back to this project's way one at a time, and with
 the default config. Each cell is the largest absolute difference over the output divided by the output's largest
-magnitude (0 = identical; the tests require < 1e-4 for `:original`).
+magnitude (0 = identical; the tests require < 1e-4 for `:original`); counts and ray masks are numbers of
+voxels / rays that differ. The rays are rendered with the fixture's directions (built with the original's +0.5),
+so `ray_pixel_offset` is not part of the table (the test checks the directions themselves).
 """
 
+import functools
 import os
 import sys
 import tempfile
 
 from absl import app
 import flax.linen as nn
+import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import save_file
 
 from configs import scannet
 from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import convert
+from nerfdet_jax import rendering
 from nerfdet_jax import train_lib
+from nerfdet_jax.models import gmlp as gmlp_lib
+from nerfdet_jax.models import nerfdet
 from tests import test_convert
 
 
@@ -34,12 +41,24 @@ def _outputs(config, variables, batch):
     return next_fun(*args, **kwargs)
 
   with nn.intercept_methods(grab):
-    out = train_lib.create_model(config).apply(variables, batch, train=False)
+    out = train_lib.create_model(config).apply(variables, batch, train=False, return_fields=True)
   out['volume'] = captured['volume']
   return out
 
 
-def _gaps(out, data) -> dict[str, float]:
+def _rays(config, fields, data):
+  """The fixture's rays rendered from the model's fields (as eval.py --nvs renders them)."""
+  n = config.nerf
+  field_fn = functools.partial(gmlp_lib.field_fn, gmlp_lib.from_config(n), fields['gmlp'])
+  t = rendering.stratified_samples(None, n.n_samples, n.near, n.far)
+  return rendering.render_rays(field_fn, jnp.asarray(data['ray_origins']), jnp.asarray(data['ray_directions']), t,
+                               fields['images'][0], fields['features'][0], fields['world2cam'][0],
+                               fields['intrinsics'][0], config.model.feature_stride, min_views=n.min_views,
+                               min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale,
+                               spacing=n.alpha_spacing, original_hw=nerfdet.ray_options(config)['original_hw'])
+
+
+def _gaps(out, data, rays) -> dict[str, float]:
   index = data['scene_index']
   seen = data['scene_count'] > 0
   rel = lambda a, b: float(np.abs(np.asarray(a, np.float64) - b).max() / np.abs(b).max())
@@ -51,6 +70,9 @@ def _gaps(out, data) -> dict[str, float]:
       ours = np.asarray(out[name][level][0]).reshape(-1, width)
       theirs = data[f'scene_{name}_{level}'].reshape(width, -1).T
       gaps[f'{name} level {level}'] = rel(ours[index] if level == 0 else ours, theirs)
+  gaps['ray rgb'] = rel(rays['rgb'], data['ray_rgb'])
+  gaps['ray depth'] = rel(rays['depth'], data['ray_depth'])
+  gaps['ray mask (rays that differ)'] = float((np.asarray(rays['valid']) != data['ray_mask']).sum())
   return gaps
 
 
@@ -65,18 +87,21 @@ def main(argv):
   variables = {k: restored[k] for k in ('params', 'batch_stats')}
   batch = test_convert._scene_batch(data)  # pylint: disable=protected-access
   rows = {':original': scannet.get_config('original')}
-  for switch in ('zero_padding', 'bgr_colors', 'unpadded_lifting', 'voxel_statistics'):
+  for switch in ('zero_padding', 'bgr_colors', 'unpadded_lifting', 'voxel_statistics', 'ray_statistics'):
     config = scannet.get_config('original')
     with config.unlocked():
       config.model.original[switch] = False
     rows[f':original, {switch}=False'] = config
   rows['default (configs/scannet.py)'] = scannet.get_config()
-  table = {name: _gaps(_outputs(config, variables, batch), data) for name, config in rows.items()}
+  table = {}
+  for name, config in rows.items():
+    out = _outputs(config, variables, batch)
+    table[name] = _gaps(out, data, _rays(config, out['fields'], data))
   columns = list(next(iter(table.values())))
   print('| mode | ' + ' | '.join(columns) + ' |')
   print('|---|' + '---|' * len(columns))
   for name, gaps in table.items():
-    print(f'| {name} | ' + ' | '.join(f'{g:.0f}' if c == 'count' else f'{g:.1e}' for c, g in gaps.items()) + ' |')
+    print(f'| {name} | ' + ' | '.join(f'{g:.0f}' if c in ('count', 'ray mask (rays that differ)') else f'{g:.1e}' for c, g in gaps.items()) + ' |')
   sys.stdout.flush()
 
 

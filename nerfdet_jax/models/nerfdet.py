@@ -12,6 +12,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from nerfdet_jax import geometry
 from nerfdet_jax import lifting
@@ -55,12 +56,18 @@ def unpadded_hw(config: ml_collections.ConfigDict) -> tuple[int, int]:
 
 
 def bgr_round_trip(images: jax.Array) -> jax.Array:
-  """uint8 RGB [..., 3] -> the original's NeRF colours: `imdenormalize(to_bgr=True).astype(uint8) / 255` of the
-  normalised image, i.e. (x - mean) / std * std + mean in float32 truncated to an integer (a value a rounding
-  error below an integer becomes the integer below), in BGR order, / 255."""
-  mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
-  std = jnp.asarray(IMAGENET_STD, jnp.float32)
-  return jnp.floor(jnp.clip(normalize_images(images) * std + mean, 0.0, 255.0))[..., ::-1] / 255.0
+  """uint8 RGB [..., 3] -> the original's NeRF colours, `imdenormalize(imnormalize(x), to_bgr=True).astype(uint8)
+  / 255`: (x - mean) * (1 / std) * std + mean in float32 as OpenCV computes it (separate roundings), truncated to
+  an integer (a value a rounding error below an integer becomes the integer below: 32 of the 768 channel values),
+  in BGR order, / 255. Computed in numpy for the 256 values of each channel and looked up, so that no compiler
+  reassociates or fuses the arithmetic into other roundings."""
+  values = np.arange(256, dtype=np.float32)[:, None]
+  mean = np.asarray(IMAGENET_MEAN, np.float32)
+  inverse = (1.0 / np.asarray(IMAGENET_STD, np.float64)).astype(np.float32)   # mmcv's stdinv, cast by OpenCV
+  table = np.floor(np.clip((values - mean) * inverse * np.asarray(IMAGENET_STD, np.float32) + mean, 0, 255)) / 255
+  table = jnp.asarray(table, jnp.float32)                                     # [256, 3], RGB columns
+  rgb = jnp.stack([table[images[..., c].astype(jnp.int32), c] for c in range(3)], axis=-1)
+  return rgb[..., ::-1]
 
 
 def original_inputs(images: jax.Array, hw: tuple[int, int], zero_padding: bool, bgr_colors: bool
@@ -80,6 +87,13 @@ def original_inputs(images: jax.Array, hw: tuple[int, int], zero_padding: bool, 
       padding = jnp.floor(jnp.asarray(IMAGENET_MEAN[::-1], jnp.float32)) / 255.0
       colors = jnp.where(inside, colors, padding)
   return normalized, colors
+
+
+def ray_options(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """The keyword arguments of `rendering.render_rays` / `render_image` that config.model.original sets."""
+  original = config.model.original
+  return dict(original_hw=unpadded_hw(config) if original.ray_statistics else None,
+              pixel_offset=0.5 if original.ray_pixel_offset else 0.0)
 
 
 def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
@@ -164,6 +178,8 @@ class NeRFDet(nn.Module):
       mapping = nn.Dense(n.feature_channels, name='mapping')
       mapped = mapping(scaled_gradient(p2, n.feature_grad_scale))
       rgb01 = colors
+      # The features the ray samples read: the original slices P2 to the unpadded image first.
+      ray_mapped = (mapped[:, :, :hw[0] // stride, :hw[1] // stride] if original.ray_statistics else mapped)
       # One submodule, one parameter tree for both paths (the voxel opacity and the rays), which apply the tree
       # as a pure function (jax.vmap / lax.map accept it, a bound module they do not). The colour layers exist
       # only with the NeRF branch.
@@ -217,7 +233,7 @@ class NeRFDet(nn.Module):
     if return_fields:
       if not n.enabled:
         raise ValueError('return_fields needs the NeRF branch (config.nerf.enabled=True).')
-      outputs['fields'] = dict(gmlp=gmlp_params, images=rgb01, features=mapped, world2cam=world2cam,
+      outputs['fields'] = dict(gmlp=gmlp_params, images=rgb01, features=ray_mapped, world2cam=world2cam,
                                intrinsics=intrinsics)
 
     # ---- NeRF branch: rays from the held-out target views, samples lifted from the sources, G-MLP, render.
@@ -225,7 +241,8 @@ class NeRFDet(nn.Module):
       if not n.enabled:
         raise ValueError('The NeRF branch is off (config.nerf.enabled=False): nothing to render.')
       rng = self.make_rng('nerf') if train else None
-      outputs['nerf'] = self._render_targets(rng, batch, field_fn, rgb01, mapped, world2cam, intrinsics, train)
+      outputs['nerf'] = self._render_targets(rng, batch, field_fn, rgb01, ray_mapped, world2cam, intrinsics,
+                                             train)
     return outputs
 
   def _render_targets(self, rng, batch, field_fn, rgb01, mapped, world2cam, intrinsics, train):
@@ -243,8 +260,9 @@ class NeRFDet(nn.Module):
       ray_key, sample_key = jax.random.split(key)
       # With depth supervision only pixels with depth are drawn; otherwise the depth (0 where unknown) is read
       # at the drawn pixels for the logs.
+      options = ray_options(self.config)
       rays = rendering.draw_rays(ray_key, t_images, t_intr, t_w2c, n.n_rays, n.margin,
-                                 t_depth if use_depth else None)
+                                 t_depth if use_depth else None, pixel_offset=options['pixel_offset'])
       row, column = rays['pixels'][:, 1].astype(jnp.int32), rays['pixels'][:, 0].astype(jnp.int32)
       rays['depth'] = t_depth[rays['view'], row, column]
       if self.config.model.original.bgr_colors:
@@ -262,7 +280,9 @@ class NeRFDet(nn.Module):
           fine_u = rendering.importance_grid(n.n_importance)
       out = rendering.render_rays(field_fn, rays['origins'], rays['directions'], t, images, feats, w2c, intr,
                                   stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples,
-                                  variance_scale=n.variance_scale, spacing=n.alpha_spacing, fine_u=fine_u)
+                                  variance_scale=n.variance_scale, spacing=n.alpha_spacing, fine_u=fine_u,
+                                  original_hw=options['original_hw'],
+                                  batch_depth_clamp=self.config.model.original.batch_depth_clamp)
       valid = out['valid']
       if use_depth:
         valid = valid & (rays['depth'] > 0)
