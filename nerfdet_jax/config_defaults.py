@@ -100,6 +100,8 @@ def base_config() -> ml_collections.ConfigDict:
                                         # all views
   o.ray_pixel_offset = False            # rays through (u + 0.5, v + 0.5) of the integer pixel whose colour they
                                         # are compared with (here: through the pixel centre)
+  o.height_ratio_intrinsics = False     # the data pipeline scales both intrinsic rows by the height ratio (here:
+                                        # each row by its own axis' ratio)
   o.batch_depth_clamp = False           # rendered depth clamped to the sample range of the whole ray batch (here:
                                         # of each ray; they differ only with jittered training samples)
 
@@ -232,7 +234,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     apply_common_variant(c, 'nerf_original')
     o = c.model.original
     o.zero_padding = o.bgr_colors = o.unpadded_lifting = o.voxel_statistics = True
-    o.ray_statistics = o.ray_pixel_offset = o.batch_depth_clamp = True
+    o.ray_statistics = o.ray_pixel_offset = o.batch_depth_clamp = o.height_ratio_intrinsics = True
     if c.data.name == 'scannet_multiview':
       # ScanNet's 1296 x 968 colour frames resized with the keep-ratio rule (320 x 239 at the low-res size).
       height, width = c.data.image_size

@@ -362,3 +362,29 @@ def test_original_mode_renders_what_the_original_renders(original_outputs, conve
   assert 0 < data['ray_mask'].sum() < len(data['ray_mask'])            # rays in and out of the loss
   _close(out['rgb'], data['ray_rgb'])
   _close(out['depth'], data['ray_depth'])
+  # The loss terms on those rays, as the original's nvs_loss_func / depth_loss_func compute them.
+  from nerfdet_jax import losses  # pylint: disable=import-outside-toplevel
+  _close(losses.photometric_loss(out['rgb'], jnp.asarray(data['ray_target_rgb']), out['valid']), data['loss_nvs'])
+  _close(losses.depth_loss(out['depth'], jnp.asarray(data['ray_target_depth']), out['valid']), data['loss_depth'])
+  # The target colours are what the model's own round trip makes of the frame at the ray pixels.
+  pixels = data['ray_pixels'].astype(int)
+  targets = nerfdet.bgr_round_trip(jnp.asarray(data['scene_images'][1][pixels[:, 1], pixels[:, 0]]))
+  np.testing.assert_array_equal(np.round(np.asarray(targets) * 255), np.round(data['ray_target_rgb'] * 255))
+
+
+def test_the_command_line_refuses_a_bad_file_in_one_line(tmp_path):
+  import subprocess  # pylint: disable=import-outside-toplevel
+  import sys  # pylint: disable=import-outside-toplevel
+  marker = tmp_path / 'ran'
+  src = tmp_path / 'evil.pth'
+  _archive(src, pickle.dumps({'state_dict': {'w': _Shell(f'touch {marker}')}}, protocol=2))
+  repo = TESTS_DIR.parent
+  result = subprocess.run([sys.executable, '-m', 'nerfdet_jax.convert', f'--src={src}',
+                           f'--config={repo / "configs" / "scannet.py"}', f'--out={tmp_path / "run"}'],
+                          cwd=repo, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, 'JAX_PLATFORMS': 'cpu'})
+  assert result.returncode != 0
+  last = result.stderr.strip().splitlines()[-1]
+  assert last.startswith('nerfdet_jax.convert: ') and 'evil.pth refers to the Python global' in last
+  assert 'Traceback' not in result.stderr
+  assert not marker.exists() and not (tmp_path / 'run').exists()

@@ -177,7 +177,7 @@ def test_pixel_offset_moves_the_ray_not_the_colour():
 def test_the_original_variant_sets_every_switch():
   config = _scannet_config('original')
   switches = {k: v for k, v in config.model.original.items() if k != 'image_hw'}
-  assert all(switches.values()) and len(switches) == 7
+  assert all(switches.values()) and len(switches) == 8
   assert tuple(config.model.original.image_hw) == (239, 320)
   assert config.nerf.density_activation == 'relu' and config.nerf.opacity_grad_scale == 1.0
   default = _scannet_config()
@@ -187,3 +187,18 @@ def test_the_original_variant_sets_every_switch():
     default.model.original.image_hw = (250, 320)
   with pytest.raises(ValueError, match='image_hw=.*must fit inside data.image_size'):
     nerfdet.unpadded_hw(default)
+
+
+def test_height_ratio_intrinsics_scale_both_rows_by_the_heights():
+  from nerfdet_jax.data import pipeline  # pylint: disable=import-outside-toplevel
+  image = np.zeros((968, 1296, 3), np.uint8)
+  intrinsics = np.array([[1169.6, 0, 646.3], [0, 1167.1, 489.9], [0, 0, 1]])
+  padded, per_axis = pipeline.resize_and_pad(image, intrinsics, (240, 320))
+  _, heights = pipeline.resize_and_pad(image, intrinsics, (240, 320), height_ratio=True)
+  assert padded.shape == (240, 320, 3)
+  np.testing.assert_allclose(per_axis[0], intrinsics[0] * 320 / 1296)
+  np.testing.assert_allclose(heights[0], intrinsics[0] * 239 / 968)
+  np.testing.assert_allclose(heights[1], intrinsics[1] * 239 / 968)
+  np.testing.assert_allclose(per_axis[1], heights[1])
+  assert pipeline.scene_options(_scannet_config('original'), train=False).height_ratio_intrinsics
+  assert not pipeline.scene_options(_scannet_config(), train=False).height_ratio_intrinsics

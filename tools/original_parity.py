@@ -183,7 +183,8 @@ def scannet_views():
 def extract_feat_case(shell, ns, data):
   """The original's `extract_feat` (test mode) on the real frames: the lifted volume (captured at the 3D neck's
   input), the view counts, the voxel opacity (captured at the G-MLP's density), the head's outputs per level; and
-  `render_rays_func` on fixed rays of a target camera (deterministic samples): colour, depth, ray mask."""
+  `render_rays_func` on fixed rays of a target camera (deterministic samples): colour, depth, ray mask, and the
+  photometric and depth loss terms of those rays."""
   images, cam2world, intrinsic = scannet_views()
   world2cam = np.linalg.inv(cam2world).astype(np.float32)
   padded = np.zeros((len(images), 240, 320, 3), np.float32)
@@ -244,6 +245,18 @@ def extract_feat_case(shell, ns, data):
   data['ray_origins'], data['ray_directions'] = origins, directions
   data['ray_rgb'], data['ray_depth'] = out['rgb'].numpy(), out['depth'].numpy()
   data['ray_mask'] = out['mask'].numpy()
+  # The NeRF loss terms as the original's nerfdet.nvs_loss_func / depth_loss_func compute them, against the
+  # target colours (frame 00011's BGR round trip at the ray pixels) and a depth.
+  colors = np.floor(np.clip((images[1].astype(np.float32) - MEAN.astype(np.float32)) * (1.0 / STD).astype(np.float32)
+                            * STD.astype(np.float32) + MEAN.astype(np.float32), 0, 255))[..., ::-1] / 255.0
+  pixels = data['ray_pixels'].astype(int)
+  gt_rgb = torch.from_numpy(colors[pixels[:, 1], pixels[:, 0]].astype(np.float32))
+  gt_depth = torch.from_numpy(np.random.default_rng(2).uniform(0.5, 4.0, (len(pixels), 1)).astype(np.float32))
+  shell.use_nerf_mask = True
+  ret = {'outputs_coarse': out, 'gt_rgb': gt_rgb, 'gt_depth': gt_depth}
+  data['ray_target_rgb'], data['ray_target_depth'] = gt_rgb.numpy(), gt_depth.numpy()[:, 0]
+  data['loss_nvs'] = ns.nerfdet.nerfdet.nvs_loss_func(shell, [ret])['loss_nvs'].numpy()
+  data['loss_depth'] = ns.nerfdet.nerfdet.depth_loss_func(shell, [ret])['loss_depth'].numpy()
   print(f"scene: voxels seen by 0/1/2/3/4 views: {[int((data['scene_count'] == i).sum()) for i in range(5)]}, alpha "
         f"{data['scene_alpha'].min():.3f}-{data['scene_alpha'].max():.3f}; rays in the loss: {out['mask'].sum()} of "
         f"{len(origins)}")

@@ -57,6 +57,7 @@ class SceneOptions:
   nyu40_ids: tuple[int, ...]
   eval_seed: int
   train: bool
+  height_ratio_intrinsics: bool = False  # config.model.original.height_ratio_intrinsics
 
 
 def scene_options(config, *, train: bool) -> SceneOptions:
@@ -72,7 +73,7 @@ def scene_options(config, *, train: bool) -> SceneOptions:
       use_depth=bool(d.use_depth), origin=tuple(float(v) for v in d.origin),
       origin_shift_std=tuple(float(v) for v in d.origin_shift_std) if train else (0.0, 0.0, 0.0),
       max_boxes=int(d.max_boxes), nyu40_ids=tuple(int(v) for v in d.nyu40_ids), eval_seed=int(d.eval_seed),
-      train=train)
+      train=train, height_ratio_intrinsics=bool(config.model.original.height_ratio_intrinsics))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -110,7 +111,7 @@ def resize_shape(height: int, width: int, out_hw: Sequence[int]) -> tuple[int, i
 
 
 def resize_and_pad(image: np.ndarray, intrinsics: np.ndarray, out_hw: Sequence[int],
-                   interpolation: int = cv2.INTER_LINEAR) -> tuple[np.ndarray, np.ndarray]:
+                   interpolation: int = cv2.INTER_LINEAR, height_ratio: bool = False) -> tuple[np.ndarray, np.ndarray]:
   """Keep-ratio resize then zero pad at the bottom / right.
 
   Args:
@@ -118,6 +119,8 @@ def resize_and_pad(image: np.ndarray, intrinsics: np.ndarray, out_hw: Sequence[i
     intrinsics: [3, 3] at (h, w).
     out_hw: (H, W).
     interpolation: cv2 flag (bilinear for colour, nearest for depth).
+    height_ratio: scale both rows by new_h / h, as the original does (one ratio from the heights; 968 -> 239 rows
+      gives 0.246901 against 320 / 1296 = 0.246914 for the columns).
 
   Returns:
     padded [H, W, ...] and the intrinsics at the new size: row 0 times new_w / w, row 1 times new_h / h, as
@@ -129,7 +132,8 @@ def resize_and_pad(image: np.ndarray, intrinsics: np.ndarray, out_hw: Sequence[i
                                                                        interpolation=interpolation)
   padded = np.zeros(tuple(out_hw) + image.shape[2:], image.dtype)
   padded[:new_h, :new_w] = resized
-  scaled = np.asarray(intrinsics, np.float64) * np.array([new_w / width, new_h / height, 1.0])[:, None]
+  column_scale = new_h / height if height_ratio else new_w / width
+  scaled = np.asarray(intrinsics, np.float64) * np.array([column_scale, new_h / height, 1.0])[:, None]
   return padded, scaled
 
 
@@ -237,7 +241,8 @@ def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Gener
   def load_views(indices):
     images, intrinsics, world2cam = [], [], []
     for index in indices:
-      image, scaled = resize_and_pad(decoded[index], base_intrinsics, (height, width))
+      image, scaled = resize_and_pad(decoded[index], base_intrinsics, (height, width),
+                                     height_ratio=options.height_ratio_intrinsics)
       images.append(image)
       intrinsics.append(scaled)
       world2cam.append(np.linalg.inv(cam2world[index]))
