@@ -39,7 +39,7 @@ def _scannet_config(variant: str = ''):
   return scannet.get_config(variant)
 
 
-def _original_state_dict() -> dict[str, np.ndarray]:
+def original_state_dict() -> dict[str, np.ndarray]:
   with open(FIXTURE / 'keys.json') as f:
     saved = json.load(f)
   parity = np.load(FIXTURE / 'parity.npz')
@@ -60,7 +60,7 @@ def converted(tmp_path_factory):
   and restored from the run folder as eval.py restores a checkpoint."""
   folder = tmp_path_factory.mktemp('convert')
   src = str(folder / 'nerfdet_r50.safetensors')
-  save_file(_original_state_dict(), src)
+  save_file(original_state_dict(), src)
   config = _scannet_config()
   out = convert.convert(src, config, str(folder / 'run'))
   workdir, state_dir = ckpt_lib.resolve_checkpoint(out)
@@ -165,7 +165,7 @@ def _renamed_for_the_port(state: dict[str, np.ndarray]) -> dict[str, np.ndarray]
 
 @pytest.mark.slow
 def test_the_ported_names_convert_to_the_same_variables(converted):
-  state = _original_state_dict()
+  state = original_state_dict()
   ported = _renamed_for_the_port(state)
   assert 'neck_3d.down_layer_1.0.conv0.conv.weight' in ported and 'bbox_head.conv_reg.weight' in ported
   variables, report = convert.convert_state_dict(ported, _scannet_config())
@@ -175,7 +175,7 @@ def test_the_ported_names_convert_to_the_same_variables(converted):
 
 
 def test_every_problem_is_listed_at_once():
-  state = _original_state_dict()
+  state = original_state_dict()
   del state['bbox_head.cls_conv.bias']
   state['bbox_head.extra.weight'] = np.zeros(3, np.float32)
   state['mapping.0.weight'] = np.zeros((16, 256), np.float32)
@@ -191,7 +191,7 @@ def test_every_problem_is_listed_at_once():
 
 
 def test_another_backbone_depth_names_the_config_to_use():
-  state = _original_state_dict()
+  state = original_state_dict()
   state.update({f'backbone.layer3.{i}.conv1.weight': np.zeros((256, 1024, 1, 1), np.float32) for i in range(6, 23)})
   with pytest.raises(convert.ConversionError, match='ResNet-101 backbone.*r101'):
     convert.convert_state_dict(state, _scannet_config())
@@ -265,7 +265,7 @@ def test_a_file_without_tensors_or_not_a_dict_is_refused(tmp_path):
 
 # ------------------------------------------------------------------------------- the composed model, :original
 
-def _scene_batch(data) -> dict:
+def scene_batch(data) -> dict:
   """The fixture's real frames as this project's batch: padded uint8 RGB, intrinsics at image resolution scaled as
   the original scales them (both rows by the height ratio 968 / 239), world2cam, the grid origin."""
   images = data['scene_images']
@@ -295,7 +295,7 @@ def original_outputs(converted):
 
   import flax.linen as nn  # pylint: disable=import-outside-toplevel
   with nn.intercept_methods(grab_neck_input):
-    outputs = model.apply(variables, _scene_batch(converted['parity']), train=False, return_fields=True)
+    outputs = model.apply(variables, scene_batch(converted['parity']), train=False, return_fields=True)
   outputs['volume'] = captured['volume']
   outputs['config'] = config
   return outputs

@@ -81,11 +81,11 @@ def main(argv):
   data = np.load(test_convert.FIXTURE / 'parity.npz')
   with tempfile.TemporaryDirectory() as folder:
     src = os.path.join(folder, 'original.safetensors')
-    save_file(test_convert._original_state_dict(), src)  # pylint: disable=protected-access
+    save_file(test_convert.original_state_dict(), src)
     out = convert.convert(src, scannet.get_config(), os.path.join(folder, 'run'))
     restored = ckpt_lib.restore_variables(ckpt_lib.resolve_checkpoint(out)[1])
   variables = {k: restored[k] for k in ('params', 'batch_stats')}
-  batch = test_convert._scene_batch(data)  # pylint: disable=protected-access
+  batch = test_convert.scene_batch(data)
   rows = {':original': scannet.get_config('original')}
   for switch in ('zero_padding', 'bgr_colors', 'unpadded_lifting', 'voxel_statistics', 'ray_statistics'):
     config = scannet.get_config('original')
