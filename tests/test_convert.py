@@ -197,6 +197,19 @@ def test_another_backbone_depth_names_the_config_to_use():
     convert.convert_state_dict(state, _scannet_config())
 
 
+def test_the_r101_model_converts_with_the_r101_config():
+  with open(FIXTURE / 'keys.json') as f:
+    saved = json.load(f)
+  state = {k: v for k, v in original_state_dict().items() if not k.startswith('backbone.')}
+  state.update({k: np.zeros(shape, np.int64) if k.endswith('num_batches_tracked') else
+                np.zeros(shape, np.float32) for k, shape in saved['backbone_r101'].items()})
+  variables, report = convert.convert_state_dict(state, _scannet_config('r101,depth,original'))
+  assert 'layer3_22' in variables['params']['backbone'] and 'layer3_23' not in variables['params']['backbone']
+  assert report['scheme'] == 'nerfdet'
+  with pytest.raises(convert.ConversionError, match='ResNet-101 backbone'):
+    convert.convert_state_dict(state, _scannet_config('original'))
+
+
 def test_an_existing_out_folder_is_refused(tmp_path):
   (tmp_path / 'run').mkdir()
   with pytest.raises(FileExistsError, match='never overwritten'):
@@ -388,3 +401,20 @@ def test_the_command_line_refuses_a_bad_file_in_one_line(tmp_path):
   assert last.startswith('nerfdet_jax.convert: ') and 'evil.pth refers to the Python global' in last
   assert 'Traceback' not in result.stderr
   assert not marker.exists() and not (tmp_path / 'run').exists()
+
+
+@pytest.mark.slow
+def test_original_mode_detection_losses_match_the_original(original_outputs, converted):
+  """The head's loss terms on the real boxes of scene0000_00: our targets (level choice, top-k centerness, the
+  valid masks from the view counts) and losses against the original's head.loss with mmdet's loss formulas."""
+  from nerfdet_jax import objective  # pylint: disable=import-outside-toplevel
+  data = converted['parity']
+  n_boxes = len(data['boxes'])
+  batch = {'origin': jnp.asarray(data['scene_origin'][None]), 'boxes': jnp.asarray(data['boxes'][None]),
+           'labels': jnp.asarray(data['box_labels'][None]), 'box_mask': jnp.ones((1, n_boxes), bool)}
+  outputs = {k: original_outputs[k] for k in ('cls', 'ctr', 'reg', 'count')}
+  terms = objective.compute_losses(outputs, batch, original_outputs['config'])
+  assert float(terms['n_pos']) > 0
+  _close(terms['cls'], data['loss_cls'])
+  _close(terms['centerness'], data['loss_centerness'])
+  _close(terms['bbox'], data['loss_bbox'])

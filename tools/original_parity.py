@@ -17,7 +17,7 @@ The shell module holds every sub-module of the original's `nerfdet` under its at
 from `nerfdet_jax.seeded_weights` (the fixture stores the seed, not the weights); the positional encoders'
 constant buffers keep their values. Written:
 
-  keys.json    {key: shape} of the whole state dict, the seed, the original's commit
+  keys.json    {key: shape} of the whole state dict, the seed, the original's commit; the R101 backbone's keys
   parity.npz   inputs and outputs: P2 of the backbone + FPN on an image batch; the 3D neck + head on a volume
                (centerness, distances, logits per level); `mapping` on features; the NeRF MLP's colour and
                density on points, statistics and directions; and the encoders' buffers
@@ -184,7 +184,7 @@ def extract_feat_case(shell, ns, data):
   """The original's `extract_feat` (test mode) on the real frames: the lifted volume (captured at the 3D neck's
   input), the view counts, the voxel opacity (captured at the G-MLP's density), the head's outputs per level; and
   `render_rays_func` on fixed rays of a target camera (deterministic samples): colour, depth, ray mask, and the
-  photometric and depth loss terms of those rays."""
+  photometric and depth loss terms of those rays; the head's loss terms on the scene's boxes."""
   images, cam2world, intrinsic = scannet_views()
   world2cam = np.linalg.inv(cam2world).astype(np.float32)
   padded = np.zeros((len(images), 240, 320, 3), np.float32)
@@ -211,6 +211,7 @@ def extract_feat_case(shell, ns, data):
   hook.remove()
   del shell.nerf_mlp.query_density
   centerness, distances, logits = shell.bbox_head(levels)
+  head_loss_case(shell, levels, valids, img_meta, data)
   data['scene_images'], data['scene_intrinsic'] = images, intrinsic.astype(np.float32)
   data['scene_world2cam'], data['scene_origin'] = world2cam, origin
   # The fixture keeps the 256-channel volume and the finest level's outputs at 2048 fixed voxels (flat x-major
@@ -257,9 +258,83 @@ def extract_feat_case(shell, ns, data):
   data['ray_target_rgb'], data['ray_target_depth'] = gt_rgb.numpy(), gt_depth.numpy()[:, 0]
   data['loss_nvs'] = ns.nerfdet.nerfdet.nvs_loss_func(shell, [ret])['loss_nvs'].numpy()
   data['loss_depth'] = ns.nerfdet.nerfdet.depth_loss_func(shell, [ret])['loss_depth'].numpy()
+  print(f"head losses: cls {data['loss_cls']:.4f}, centerness {data['loss_centerness']:.4f}, bbox "
+        f"{data['loss_bbox']:.4f} ({len(data['boxes'])} boxes)")
   print(f"scene: voxels seen by 0/1/2/3/4 views: {[int((data['scene_count'] == i).sum()) for i in range(5)]}, alpha "
         f"{data['scene_alpha'].min():.3f}-{data['scene_alpha'].max():.3f}; rays in the loss: {out['mask'].sum()} of "
         f"{len(origins)}")
+
+
+NYU40_IDS = (3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39)   # the 18 ScanNet classes
+
+
+class FocalLoss:
+  """mmdet's FocalLoss(use_sigmoid, gamma 2, alpha 0.25), transcribed: the sum over locations and classes of
+  -alpha (1 - p)^2 log p (the labelled class) and -(1 - alpha) p^2 log(1 - p) (every other class; label -1 marks
+  background, as the CUDA kernel the original trains with reads it), divided by avg_factor."""
+
+  def __call__(self, logits, labels, avg_factor):
+    target = torch.zeros_like(logits)
+    keep = labels >= 0
+    target[keep.nonzero()[:, 0], labels[keep]] = 1.0
+    p = torch.sigmoid(logits)
+    loss = (-0.25 * (1 - p) ** 2 * F.logsigmoid(logits) * target
+            - 0.75 * p ** 2 * F.logsigmoid(-logits) * (1 - target))
+    return loss.sum() / avg_factor
+
+
+class CenternessLoss:
+  """mmdet's CrossEntropyLoss(use_sigmoid=True), transcribed: summed BCE with logits / avg_factor."""
+
+  def __call__(self, logits, target, avg_factor):
+    return F.binary_cross_entropy_with_logits(logits, target, reduction='none').sum() / avg_factor
+
+
+class AxisAlignedIoULoss:
+  """mmdet3d's AxisAlignedIoULoss, transcribed: 1 - IoU of (x1, y1, z1, x2, y2, z2) boxes, weighted, summed and
+  divided by avg_factor."""
+
+  def __call__(self, pred, target, weight, avg_factor):
+    low = torch.maximum(pred[:, :3], target[:, :3])
+    high = torch.minimum(pred[:, 3:], target[:, 3:])
+    overlap = (high - low).clamp(min=0).prod(-1)
+    volume = lambda b: (b[:, 3:] - b[:, :3]).prod(-1)
+    iou = overlap / torch.clamp(volume(pred) + volume(target) - overlap, min=1e-6)
+    return ((1 - iou) * weight).sum() / avg_factor
+
+
+class Boxes:
+  """The three properties of mmdet3d's DepthInstance3DBoxes the head's targets read (boxes given by gravity
+  centre and size; the tensor holds the bottom centre, as mmdet3d stores depth boxes)."""
+
+  def __init__(self, centre_size):
+    self.gravity_center = centre_size[:, :3]
+    bottom = centre_size.clone()
+    bottom[:, 2] -= centre_size[:, 5] / 2
+    self.tensor = bottom
+    self.volume = centre_size[:, 3:6].prod(-1)
+    self.device = centre_size.device
+
+  def __len__(self):
+    return len(self.tensor)
+
+
+def head_loss_case(shell, levels, valids, img_meta, data):
+  """The original head's loss (its own get_targets, level choice, top-k centerness, valid masks from the view
+  counts) on the real boxes of scene0000_00 mapped to the 18 classes, with the three loss functions transcribed."""
+  boxes = np.load('tests/data/scannet_real_mini/scannet_instance_data/scene0000_00_aligned_bbox.npy')
+  keep = np.isin(boxes[:, 6].astype(int), NYU40_IDS)
+  labels = np.array([NYU40_IDS.index(int(i)) for i in boxes[keep, 6]])
+  centre_size = torch.from_numpy(boxes[keep, :6].astype(np.float32))
+  head = shell.bbox_head
+  head.voxel_size = shell.voxel_size
+  head.loss_cls, head.loss_centerness, head.loss_bbox = FocalLoss(), CenternessLoss(), AxisAlignedIoULoss()
+  centerness, distances, logits = head(levels)
+  losses = head.loss(centerness, distances, logits, valids.float(), [img_meta], [Boxes(centre_size)],
+                     [torch.from_numpy(labels)])
+  data['boxes'], data['box_labels'] = boxes[keep, :6].astype(np.float32), labels.astype(np.int32)
+  for name in ('loss_cls', 'loss_centerness', 'loss_bbox'):
+    data[name] = losses[name].numpy()
 
 
 def write_torch_files(out: str) -> None:
@@ -326,7 +401,9 @@ def main():
   np.savez_compressed(os.path.join(args.out, 'parity.npz'), **data)
   with open(os.path.join(args.out, 'keys.json'), 'w') as f:
     json.dump({'seed': SEED, 'commit': official_loader.official_commit(), 'torch': torch.__version__,
-               'keys': {k: list(v.shape) for k, v in state.items()}}, f, indent=1)
+               'keys': {k: list(v.shape) for k, v in state.items()},
+               'backbone_r101': {f'backbone.{k}': list(v.shape)
+                                 for k, v in ResNet(blocks=(3, 4, 23, 3)).state_dict().items()}}, f, indent=1)
   write_torch_files(args.out)
   print(f'{len(state)} keys, {sum(v.numel() for v in state.values()):,} values; outputs: '
         + ', '.join(f'{k} {v.shape}' for k, v in data.items() if not k.startswith('buffer:')))
