@@ -202,3 +202,12 @@ def test_height_ratio_intrinsics_scale_both_rows_by_the_heights():
   np.testing.assert_allclose(per_axis[1], heights[1])
   assert pipeline.scene_options(_scannet_config('original'), train=False).height_ratio_intrinsics
   assert not pipeline.scene_options(_scannet_config(), train=False).height_ratio_intrinsics
+
+
+def test_frames_of_another_size_than_image_hw_are_refused(tmp_path):
+  from nerfdet_jax.data import pipeline  # pylint: disable=import-outside-toplevel
+  options = pipeline.scene_options(_scannet_config('original'), train=False)
+  assert options.unpadded_hw == (239, 320)
+  assert pipeline.resize_shape(968, 1296, (240, 320)) == (239, 320)
+  assert pipeline.resize_shape(480, 640, (240, 320)) != options.unpadded_hw   # a 640 x 480 export: (240, 320)
+  assert pipeline.scene_options(_scannet_config(), train=False).unpadded_hw is None

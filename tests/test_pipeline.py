@@ -392,3 +392,18 @@ def test_concurrent_first_use_prepares_once(tmp_path):
   folders = [f for f in os.listdir(tmp_path / 'tfds' / 'synthetic_rooms') if not f.startswith('.')]
   assert folders == ['v1_n4-2_f8_96x128_o3-10_s0']
   assert os.listdir(tmp_path / 'tfds' / 'synthetic_rooms' / folders[0]) == ['1.0.0']   # no incomplete.* left
+
+
+def test_frames_that_do_not_resize_to_the_original_image_hw_are_refused(dirs):
+  import tensorflow_datasets as tfds  # pylint: disable=import-outside-toplevel
+  config = _config(*dirs)
+  record = dict(tfds.builder_from_directory(builders.dataset_dir(config.data)).as_data_source('train')[0])
+  height, width = config.data.image_size
+  with config.unlocked():
+    config.model.original.image_hw = (height, width)           # what the tiny rooms' frames resize to
+  pipeline.make_scene_example(record, pipeline.scene_options(config, train=False), np.random.default_rng(0))
+  with config.unlocked():
+    config.model.original.image_hw = (height - 1, width)
+  with pytest.raises(ValueError, match=r'resizes to .* but config.model.original.image_hw is .*set '
+                     r'--config.model.original.image_hw=' + f'{height},{width}'):
+    pipeline.make_scene_example(record, pipeline.scene_options(config, train=False), np.random.default_rng(0))

@@ -58,6 +58,7 @@ class SceneOptions:
   eval_seed: int
   train: bool
   height_ratio_intrinsics: bool = False  # config.model.original.height_ratio_intrinsics
+  unpadded_hw: tuple[int, int] | None = None  # config.model.original.image_hw when set: every frame must resize to it
 
 
 def scene_options(config, *, train: bool) -> SceneOptions:
@@ -73,7 +74,9 @@ def scene_options(config, *, train: bool) -> SceneOptions:
       use_depth=bool(d.use_depth), origin=tuple(float(v) for v in d.origin),
       origin_shift_std=tuple(float(v) for v in d.origin_shift_std) if train else (0.0, 0.0, 0.0),
       max_boxes=int(d.max_boxes), nyu40_ids=tuple(int(v) for v in d.nyu40_ids), eval_seed=int(d.eval_seed),
-      train=train, height_ratio_intrinsics=bool(config.model.original.height_ratio_intrinsics))
+      train=train, height_ratio_intrinsics=bool(config.model.original.height_ratio_intrinsics),
+      unpadded_hw=(tuple(int(v) for v in config.model.original.image_hw)
+                   if tuple(config.model.original.image_hw) != (0, 0) else None))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -241,6 +244,13 @@ def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Gener
   def load_views(indices):
     images, intrinsics, world2cam = [], [], []
     for index in indices:
+      resized = resize_shape(*decoded[index].shape[:2], (height, width))
+      if options.unpadded_hw is not None and resized != options.unpadded_hw:
+        raise ValueError(
+            f'{scene_id}: a {decoded[index].shape[1]} x {decoded[index].shape[0]} frame resizes to {resized[1]} x '
+            f'{resized[0]}, but config.model.original.image_hw is {options.unpadded_hw} (the unpadded size the '
+            "original's computation refers to): set --config.model.original.image_hw="
+            f'{resized[0]},{resized[1]} for these frames.')
       image, scaled = resize_and_pad(decoded[index], base_intrinsics, (height, width),
                                      height_ratio=options.height_ratio_intrinsics)
       images.append(image)
