@@ -347,7 +347,7 @@ def test_inspect_prepare_and_benchmark_commands(dirs, tmp_path):
   usage = run('-m', 'nerfdet_jax.data.prepare', 'scannet')
   assert usage.returncode != 0 and '--src' in usage.stderr
   out = tmp_path / 'views'
-  shown = run('-m', 'nerfdet_jax.data.inspect', '--config=configs/synthetic.py:tiny', *overrides, f'--out={out}',
+  shown = run('-m', 'nerfdet_jax.data.overview', '--config=configs/synthetic.py:tiny', *overrides, f'--out={out}',
               '--scenes=1', '--views=2')
   assert shown.returncode == 0, shown.stderr[-2000:]
   summary = json.loads(shown.stdout[:shown.stdout.index('\nwrote ')])

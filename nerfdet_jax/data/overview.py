@@ -1,7 +1,7 @@
 """Prints a summary of a prepared dataset and writes PNGs of a few views with the ground-truth boxes drawn in.
 
-  python -m nerfdet_jax.data.inspect --config=configs/synthetic.py:tiny --out=/tmp/inspect
-  python -m nerfdet_jax.data.inspect --config=configs/scannet.py --split=validation --scenes=3 --views=4
+  python -m nerfdet_jax.data.overview --config=configs/synthetic.py:tiny --out=/tmp/inspect
+  python -m nerfdet_jax.data.overview --config=configs/scannet.py --split=validation --scenes=3 --views=4
 
 The summary counts, per split, the scenes, frames (total / min / max per scene), the boxes per class of
 config.data.class_names, and the scenes without boxes. The PNGs show what the model sees: views as the
