@@ -40,6 +40,12 @@ def _scannet_config(variant: str = ''):
 
 
 def original_state_dict() -> dict[str, np.ndarray]:
+  """The fixture's original-named state dict (a fresh dict; its arrays are shared, rebuilt once per process)."""
+  return dict(_seeded_original_state())
+
+
+@functools.lru_cache(maxsize=1)
+def _seeded_original_state() -> dict[str, np.ndarray]:
   with open(FIXTURE / 'keys.json') as f:
     saved = json.load(f)
   parity = np.load(FIXTURE / 'parity.npz')
@@ -95,9 +101,13 @@ def test_run_folder_is_what_eval_reads(converted):
 def test_backbone_and_fpn_match_the_original(converted):
   p, bs, data = converted['variables']['params'], converted['variables']['batch_stats'], converted['parity']
   image = jnp.asarray(data['image'].transpose(0, 2, 3, 1))
-  stages = resnet.ResNet(depth=50).apply({'params': p['backbone'], 'batch_stats': bs['backbone']}, image,
-                                         train=False)
-  p2 = fpn_lib.FPN(out_channels=256).apply({'params': p['fpn']}, stages)
+  @jax.jit
+  def p2_of(image):
+    stages = resnet.ResNet(depth=50).apply({'params': p['backbone'], 'batch_stats': bs['backbone']}, image,
+                                           train=False)
+    return fpn_lib.FPN(out_channels=256).apply({'params': p['fpn']}, stages)
+
+  p2 = p2_of(image)
   _close(p2, data['p2'].transpose(0, 2, 3, 1))
 
 
@@ -307,6 +317,9 @@ def original_outputs(converted):
     return next_fun(*args, **kwargs)
 
   import flax.linen as nn  # pylint: disable=import-outside-toplevel
+  # Run op by op, not under jax.jit: XLA's fused projection arithmetic rounds differently from the original's, which
+  # moves one of the 9468 seen voxels across a nearest-pixel boundary (alpha 0.073 against 0.068 measured); eagerly
+  # every voxel matches.
   with nn.intercept_methods(grab_neck_input):
     outputs = model.apply(variables, scene_batch(converted['parity']), train=False, return_fields=True)
   outputs['volume'] = captured['volume']
