@@ -240,6 +240,27 @@ def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, im
   return jnp.reshape(alpha, lead_shape), jnp.reshape(n_views, lead_shape)
 
 
+def _mean_and_spread(view_values: Callable, views, n_points: int, n_channels: int, remat: bool):
+  """The original's two-pass statistics over the views: view_values(view) -> (values [N, C], weight [N] of the
+  view in the mean, counted [N] of the view in n). Returns (mean = sum weight * values / (n + 1e-8),
+  spread = the sum over ALL views of (values - mean)^2, n)."""
+
+  def sum_body(carry, view):
+    value_sum, count = carry
+    values, weight, counted = view_values(view)
+    return (value_sum + values * weight[:, None], count + counted), None
+
+  value_sum, count = _scan_views(sum_body, (jnp.zeros((n_points, n_channels), jnp.float32),
+                                            jnp.zeros((n_points,), jnp.float32)), views, remat)
+  mean = value_sum / (count[:, None] + 1e-8)
+
+  def square_body(square_sum, view):
+    values = view_values(view)[0]
+    return square_sum + (values - mean) ** 2, None
+
+  return mean, _scan_views(square_body, jnp.zeros((n_points, n_channels), jnp.float32), views, remat), count
+
+
 def original_voxel_statistics(points: Array, colors: Array, mapped: Array, mapping_bias: Array, world2cam: Array,
                               intrinsics: Array, feature_stride: int, *, remat: bool = True) -> tuple[Array, Array]:
   """The G-MLP input at voxel points exactly as the original computes it (`config.model.original.voxel_statistics`).
@@ -285,26 +306,12 @@ def original_voxel_statistics(points: Array, colors: Array, mapped: Array, mappi
     feat, feat_seen = nearest(mapped_v, world2cam_v, feat_intrinsics_v)
     values = jnp.concatenate([jnp.where(rgb_seen[:, None], rgb, 0.0), jnp.where(feat_seen[:, None], feat, bias)],
                              axis=-1)
-    return values, feat_seen
+    return values, jnp.ones_like(points[:, 0]), feat_seen.astype(jnp.float32)
 
   views = (colors, mapped, world2cam, intrinsics, feat_intrinsics)
   n_channels = 3 + mapped.shape[-1]
-
-  def sum_body(carry, view):
-    value_sum, count = carry
-    values, seen = view_values(view)
-    return (value_sum + values, count + seen.astype(jnp.float32)), None
-
   n_points = points.shape[0]
-  value_sum, count = _scan_views(sum_body, (jnp.zeros((n_points, n_channels), jnp.float32),
-                                            jnp.zeros((n_points,), jnp.float32)), views, remat)
-  mean = value_sum / (count[:, None] + 1e-8)
-
-  def square_body(square_sum, view):
-    values, _ = view_values(view)
-    return square_sum + (values - mean) ** 2, None
-
-  square_sum = _scan_views(square_body, jnp.zeros((n_points, n_channels), jnp.float32), views, remat)
+  mean, square_sum, count = _mean_and_spread(view_values, views, n_points, n_channels, remat)
   variance = jnp.where(count[:, None] > 0, square_sum / (count[:, None] + 1e-8), 1e6)
   stats = jnp.stack([mean, jnp.exp(-variance)], axis=-1).reshape((n_points, 2 * n_channels))
   return stats, count
@@ -378,25 +385,11 @@ def original_ray_statistics(points: Array, colors: Array, mapped: Array, world2c
                 & (camera[:, 2] > 0))
     values = jnp.concatenate([bilinear_sample_zeros(color_v, uv * color_scale),
                               bilinear_sample_zeros(mapped_v, uv * feature_scale)], axis=-1)
-    return values, observed.astype(jnp.float32)
+    observed = observed.astype(jnp.float32)
+    return values, observed, observed
 
   views = (colors, mapped, world2cam, intrinsics)
   n_channels = 3 + mapped.shape[-1]
-  n_points = points.shape[0]
-
-  def sum_body(carry, view):
-    value_sum, count = carry
-    values, observed = view_values(view)
-    return (value_sum + values * observed[:, None], count + observed), None
-
-  value_sum, count = _scan_views(sum_body, (jnp.zeros((n_points, n_channels), jnp.float32),
-                                            jnp.zeros((n_points,), jnp.float32)), views, remat)
-  mean = value_sum / (count[:, None] + 1e-8)
-
-  def square_body(square_sum, view):
-    values, _ = view_values(view)
-    return square_sum + (values - mean) ** 2, None
-
-  square_sum = _scan_views(square_body, jnp.zeros((n_points, n_channels), jnp.float32), views, remat)
+  mean, square_sum, count = _mean_and_spread(view_values, views, points.shape[0], n_channels, remat)
   stats = jnp.concatenate([mean, jnp.exp(-square_sum / (count[:, None] + 1e-8))], axis=-1)
   return stats, count

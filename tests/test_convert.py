@@ -303,12 +303,14 @@ def scene_batch(data) -> dict:
           'origin': jnp.asarray(data['scene_origin'][None])}
 
 
-@pytest.fixture(scope='module')
-def original_outputs(converted):
+def model_outputs(config, variables, batch) -> dict:
+  """The model's evaluation outputs (with the fields) and 'volume', the 3D neck's input, captured in the call.
+
+  Run op by op, not under jax.jit: XLA's fused projection arithmetic rounds differently from the original's, which
+  moves one of the 9468 seen voxels across a nearest-pixel boundary (alpha 0.073 against 0.068 measured); eagerly
+  every voxel matches."""
+  import flax.linen as nn  # pylint: disable=import-outside-toplevel
   from nerfdet_jax import train_lib  # pylint: disable=import-outside-toplevel
-  config = _scannet_config('original')
-  model = train_lib.create_model(config)
-  variables = {k: converted['variables'][k] for k in ('params', 'batch_stats')}
   captured = {}
 
   def grab_neck_input(next_fun, args, kwargs, context):
@@ -316,13 +318,17 @@ def original_outputs(converted):
       captured['volume'] = args[0]
     return next_fun(*args, **kwargs)
 
-  import flax.linen as nn  # pylint: disable=import-outside-toplevel
-  # Run op by op, not under jax.jit: XLA's fused projection arithmetic rounds differently from the original's, which
-  # moves one of the 9468 seen voxels across a nearest-pixel boundary (alpha 0.073 against 0.068 measured); eagerly
-  # every voxel matches.
   with nn.intercept_methods(grab_neck_input):
-    outputs = model.apply(variables, scene_batch(converted['parity']), train=False, return_fields=True)
+    outputs = train_lib.create_model(config).apply(variables, batch, train=False, return_fields=True)
   outputs['volume'] = captured['volume']
+  return outputs
+
+
+@pytest.fixture(scope='module')
+def original_outputs(converted):
+  config = _scannet_config('original')
+  variables = {k: converted['variables'][k] for k in ('params', 'batch_stats')}
+  outputs = model_outputs(config, variables, scene_batch(converted['parity']))
   outputs['config'] = config
   return outputs
 

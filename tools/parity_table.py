@@ -17,7 +17,6 @@ import sys
 import tempfile
 
 from absl import app
-import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import save_file
@@ -26,24 +25,9 @@ from configs import scannet
 from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import convert
 from nerfdet_jax import rendering
-from nerfdet_jax import train_lib
 from nerfdet_jax.models import gmlp as gmlp_lib
 from nerfdet_jax.models import nerfdet
 from tests import test_convert
-
-
-def _outputs(config, variables, batch):
-  captured = {}
-
-  def grab(next_fun, args, kwargs, context):
-    if context.module.name == 'neck' and context.method_name == '__call__':
-      captured['volume'] = args[0]
-    return next_fun(*args, **kwargs)
-
-  with nn.intercept_methods(grab):
-    out = train_lib.create_model(config).apply(variables, batch, train=False, return_fields=True)
-  out['volume'] = captured['volume']
-  return out
 
 
 def _rays(config, fields, data):
@@ -95,7 +79,7 @@ def main(argv):
   rows['default (configs/scannet.py)'] = scannet.get_config()
   table = {}
   for name, config in rows.items():
-    out = _outputs(config, variables, batch)
+    out = test_convert.model_outputs(config, variables, batch)
     table[name] = _gaps(out, data, _rays(config, out['fields'], data))
   columns = list(next(iter(table.values())))
   print('| mode | ' + ' | '.join(columns) + ' |')
