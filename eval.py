@@ -14,7 +14,6 @@ scores, labels per scene) into --out (default: <workdir>/eval_<step>); --visuali
 """
 
 import os
-import sys
 
 from absl import app
 from absl import flags
@@ -28,6 +27,7 @@ from nerfdet_jax import capture_eval
 from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import cli
 from nerfdet_jax import eval_lib
+from nerfdet_jax import files
 from nerfdet_jax import metrics
 from nerfdet_jax import sharding
 from nerfdet_jax import train_lib
@@ -71,9 +71,7 @@ def main(argv):
   if _CENTER_GRID.value is not None:
     with config.unlocked():
       config.eval.center_grid = _CENTER_GRID.value
-  sharding.set_cpu_devices(config.train.cpu_devices)
-  sharding.initialize_distributed(config.train.coordinator_address, config.train.num_processes,
-                                  config.train.process_id)
+  sharding.start_runtime(config.runtime)
   restored = ckpt_lib.restore_variables(state_dir)
   step = restored.pop('step')
   logging.info('Evaluating %s (step %d)', state_dir, step)
@@ -84,11 +82,10 @@ def main(argv):
   nvs = _NVS.value or (config.eval.nvs and config.nerf.enabled)
   if _SCENE.value:
     folder = os.path.abspath(os.path.expanduser(_SCENE.value))
-    out_dir = _OUT.value or os.path.join(workdir, f'capture_{os.path.basename(folder)}_{step}')
-    try:
-      summary = capture_eval.run_capture(config, model, restored, folder, out_dir, nvs=nvs, step=step)
-    except capture.CaptureError as error:
-      sys.exit(f'eval.py --scene: {error}')
+    out_dir = files.ensure_writable_dir(
+        _OUT.value or os.path.join(workdir, f'capture_{os.path.basename(folder)}_{step}'), 'The output folder',
+        'pass --out=<a writable folder>.')
+    summary = capture_eval.run_capture(config, model, restored, folder, out_dir, nvs=nvs, step=step)
     prediction = summary['predictions']
     print(f'{summary["scene_id"]}: {summary["num_detections"]} detections ({summary["num_shown"]} with score >= '
           f'{summary["visualize_score_thr"]:g} drawn), grid centre {summary["origin"]} '
@@ -102,10 +99,12 @@ def main(argv):
     return
   mesh = sharding.make_mesh()
   variables = jax.device_put(restored, sharding.replicated(mesh))
-  out_dir = _OUT.value or os.path.join(workdir, f'eval_{step}')
+  out_dir = files.ensure_writable_dir(_OUT.value or os.path.join(workdir, f'eval_{step}'), 'The output folder',
+                                     'pass --out=<a writable folder>.')
   visualize = config.eval.visualize if _VISUALIZE.value is None else _VISUALIZE.value
   results, _ = eval_lib.Evaluator(config, model, mesh)(variables, split=_SPLIT.value, max_scenes=_MAX_SCENES.value,
-                                                       out_dir=out_dir, nvs=nvs, step=step, visualize=visualize)
+                                                       out_dir=out_dir, nvs=nvs, step=step, visualize=visualize,
+                                                       log_table=False)
   print(metrics.format_ap_table(results, tuple(config.data.class_names), tuple(config.eval.iou_thresholds)))
   if 'nvs_psnr' in results:
     print('NVS: ' + ', '.join(f'{k[4:]}={v:.4f}' for k, v in results.items() if k.startswith('nvs_')))
@@ -115,4 +114,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

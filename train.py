@@ -2,7 +2,7 @@
 
   python train.py                                                   # the built-in synthetic rooms (runs/synthetic)
   python train.py --config=configs/scannet.py --workdir=runs/scannet_r50
-  python train.py --config=configs/scannet.py:depth --config.train.log_every=10
+  python train.py --config=configs/scannet.py:depth --config.runtime.log_every=10
 
 Re-running the same command resumes from the latest checkpoint in --workdir. Any config field can be overridden
 with --config.<section>.<field>=value; a mistyped field is an error.
@@ -16,6 +16,7 @@ from absl import logging
 from ml_collections import config_flags
 
 from nerfdet_jax import cli
+from nerfdet_jax import sharding
 from nerfdet_jax import train_lib
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
@@ -38,8 +39,9 @@ def main(argv):
     raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
   workdir = _WORKDIR.value or default_workdir(config_flags.get_config_filename(flags.FLAGS['config']))
   logging.info('workdir: %s', os.path.abspath(workdir))
+  sharding.start_runtime(_CONFIG.value.runtime)
   train_lib.train_and_evaluate(_CONFIG.value, workdir)
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

@@ -24,6 +24,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from nerfdet_jax import geometry
+
 MIB = 1 << 20
 GIB = 1 << 30
 
@@ -237,17 +239,8 @@ def argv_summary() -> str:
 # ------------------------------------------------------------------------------------------------ inputs
 
 def look_at_world2cam(positions: np.ndarray, targets: np.ndarray) -> np.ndarray:
-  """world2cam [V, 4, 4] of OpenCV cameras (x right, y down, z forward) at `positions` [V, 3] looking at
-  `targets` [V, 3], world z up (no roll)."""
-  forward = targets - positions
-  forward /= np.linalg.norm(forward, axis=-1, keepdims=True)
-  right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
-  right /= np.linalg.norm(right, axis=-1, keepdims=True)
-  down = np.cross(forward, right)
-  cam2world = np.tile(np.eye(4), (len(positions), 1, 1))
-  cam2world[:, :3, 0], cam2world[:, :3, 1], cam2world[:, :3, 2] = right, down, forward
-  cam2world[:, :3, 3] = positions
-  return np.linalg.inv(cam2world).astype(np.float32)
+  """world2cam [V, 4, 4] float32 of OpenCV cameras at `positions` [V, 3] looking at `targets` [V, 3], no roll."""
+  return np.stack([np.linalg.inv(geometry.look_at(p, t)) for p, t in zip(positions, targets)]).astype(np.float32)
 
 
 def scan_cameras(rng: np.random.Generator, num_views: int, image_hw: Sequence[int], center: Sequence[float],
@@ -292,6 +285,6 @@ def scene_batch(config, seed: int = 0, num_scenes: int = 1, source_views: int | 
   sizes = rng.uniform(0.4, 1.6, (num_scenes, n_boxes, 3))
   centers = center + rng.uniform(-0.3, 0.3, (num_scenes, n_boxes, 3)) * extent
   batch['boxes'][:, :n_boxes] = np.concatenate([centers, sizes], axis=-1)
-  batch['labels'][:, :n_boxes] = rng.integers(0, config.head.n_classes, (num_scenes, n_boxes))
+  batch['labels'][:, :n_boxes] = rng.integers(0, len(config.data.class_names), (num_scenes, n_boxes))
   batch['box_mask'][:, :n_boxes] = True
   return batch

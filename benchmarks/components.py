@@ -209,13 +209,13 @@ def nerf_case(config, rng):
 
 
 def neck_head_case(config, rng):
-  m, h = config.model, config.head
+  m = config.model
   dtype = nerfdet.compute_dtype(config)
   scene = _scene(config)
   neck = neck3d.FastIndoorImVoxelNeck(out_channels=m.neck_channels, n_blocks=tuple(m.neck_blocks),
                                       conv_impl=m.conv3d_impl, dtype=dtype)
-  head = head_lib.ImVoxelHead(n_classes=h.n_classes, n_levels=len(m.neck_blocks), conv_impl=m.conv3d_impl,
-                              dtype=dtype)
+  head = head_lib.ImVoxelHead(n_classes=len(config.data.class_names), n_levels=len(m.neck_blocks),
+                              conv_impl=m.conv3d_impl, dtype=dtype)
   volume = _random(rng, (1,) + tuple(m.n_voxels) + (m.fpn_channels,))
   # Every voxel seen (the count only masks locations in the losses).
   count = jnp.full((1,) + tuple(m.n_voxels), 3.0)

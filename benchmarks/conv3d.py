@@ -7,7 +7,7 @@
 Each record: the case, the implementation, the compile time (lowering + XLA compile) and the median of `repeats`
 timed runs after one warm-up, for the forward pass ('fwd') and for forward + gradients with respect to input and
 kernel ('fwd_bwd'), plus the 1-minute load average before the case (the machine may be shared). The 'auto' choice
-in nerfdet_jax/models/conv3d.py (auto_conv_impl) is made from these figures.
+in nerfdet_jax/models/layers.py (auto_conv_impl) is made from these figures.
 """
 
 import argparse
@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nerfdet_jax.models import conv3d as conv3d_lib
+from nerfdet_jax.models import layers as conv3d_lib
 from nerfdet_jax.models import neck3d
 
 # (name, input shape [N, X, Y, Z, Cin], Cout, kernel, stride, padding): every convolution of FastIndoorImVoxelNeck

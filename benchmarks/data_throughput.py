@@ -57,7 +57,7 @@ def main(argv):
   spec = config_flags.get_config_filename(flags.FLAGS['config'])
   d = config.data
   for workers in (int(w) for w in _WORKERS.value):
-    config.data.worker_count = workers
+    config.runtime.worker_count = workers
     for mode in _MODES.value:
       record = {'benchmark': 'data_throughput', 'config': os.path.relpath(spec, config_utils.REPO_ROOT)
                 if os.path.isabs(spec) else spec, 'dataset': d.name, 'worker_count': workers,

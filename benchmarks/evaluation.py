@@ -7,7 +7,7 @@ Runs `--calls` evaluations (detection mAP, the held-out views and, with the conf
 views) of freshly initialised parameters two ways: through one `eval_lib.Evaluator` kept across the calls (what
 the training loop and eval.py do) and through a new `Evaluator` per call (what rebuilding the jitted functions at
 every evaluation costs). For each call: the wall time, and the number and total seconds of XLA backend compilations
-seen by a `jax.monitoring` listener. The saving per evaluation after the first is the compile seconds of the
+seen by `compile_log.backend_compilations` (a `jax.monitoring` listener). The saving per evaluation after the first is the compile seconds of the
 rebuilt calls. The dataset is prepared first if it is the synthetic one and is missing.
 """
 
@@ -18,12 +18,12 @@ import time
 from absl import app
 from absl import flags
 import jax
-from jax import monitoring
 from ml_collections import config_flags
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
+from nerfdet_jax import compile_log  # noqa: E402
 from nerfdet_jax import config_utils  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -32,8 +32,6 @@ _CONFIG = config_flags.DEFINE_config_file(
 _SCENES = flags.DEFINE_integer('scenes', 4, 'Evaluation scenes per call (config.train.eval_max_scenes in training).')
 _CALLS = flags.DEFINE_integer('calls', 2, 'Evaluations per way.')
 _JSONL = flags.DEFINE_string('jsonl', None, 'Also append the records to this file.')
-
-COMPILE_EVENT = '/jax/core/compile/backend_compile_duration'
 
 
 def main(argv):
@@ -44,24 +42,16 @@ def main(argv):
   from nerfdet_jax import train_lib  # pylint: disable=import-outside-toplevel
   from nerfdet_jax.data import builders  # pylint: disable=import-outside-toplevel
   config = _CONFIG.value
-  config.data.worker_count = 0
+  config.runtime.worker_count = 0
   config.lock()
   builders.ensure_prepared(config.data)
-  sharding.set_cpu_devices(config.train.cpu_devices)
+  sharding.start_runtime(config.runtime)
   mesh = sharding.make_mesh()
   model = train_lib.create_model(config)
   variables = jax.device_put(train_lib.init_variables(config, model), sharding.replicated(mesh))
-  compiles: list[float] = []
-
-  def on_event(event, duration, **kwargs):
-    del kwargs
-    if event == COMPILE_EVENT:
-      compiles.append(duration)
-
-  monitoring.register_event_duration_secs_listener(on_event)
   machine = common.machine()
   kept = eval_lib.Evaluator(config, model, mesh)
-  try:
+  with compile_log.backend_compilations() as compiles:
     for way in ('kept', 'rebuilt'):
       for call in range(_CALLS.value):
         evaluator = kept if way == 'kept' else eval_lib.Evaluator(config, model, mesh)
@@ -74,8 +64,6 @@ def main(argv):
                      'wall_s': round(wall, 2), 'compilations': len(compiled),
                      'compile_s': round(sum(compiled), 2), 'load1_before': load, 'load1_after': common.load1(),
                      'machine': machine}, _JSONL.value)
-  finally:
-    monitoring.unregister_event_duration_listener(on_event)
 
 
 if __name__ == '__main__':

@@ -68,15 +68,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   n.color_mode = 'residual'
   n.opacity_grad_scale = 0.0
 
-  h.n_classes = len(synthetic.CLASSES)
   h.nms_pre = 500
   h.max_outputs = 200
 
   o.lr = 1e-3
   o.epochs = 12
-  t.cpu_devices = 2                     # the 2-core default machine: 2 devices x 1 scene (~2x the throughput)
-  t.log_every = 20
-  t.checkpoint_every = 200
+  c.runtime.cpu_devices = 2             # the 2-core default machine: 2 devices x 1 scene (~2x the throughput)
+  c.runtime.log_every = 20
+  c.runtime.checkpoint_every = 200
   t.eval_every_epochs = 4
   c.eval.nvs = True                     # every evaluation also renders the held-out views (PSNR, SSIM, depth)
   c.eval.nvs_novel_views = 4            # the 'nearest' protocol on 40-frame rooms: 4 novel views x 20 sources
@@ -95,7 +94,7 @@ def _tiny(c: ml_collections.ConfigDict) -> None:
   d.eval_n_images = 5
   d.eval_target_views = 1
   d.max_boxes = 12
-  d.worker_count = 0
+  c.runtime.worker_count = 0
   d.synthetic.num_train_scenes = 4
   d.synthetic.num_val_scenes = 2
   d.synthetic.frames_per_scene = 8
@@ -114,6 +113,6 @@ def _tiny(c: ml_collections.ConfigDict) -> None:
   h.nms_pre = 100
   h.max_outputs = 50
   o.epochs = 2
-  t.log_every = 1
-  t.checkpoint_every = 2
+  c.runtime.log_every = 1
+  c.runtime.checkpoint_every = 2
   t.eval_every_epochs = 0

@@ -31,8 +31,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from nerfdet_jax import geometry
-from nerfdet_jax.data import pipeline
 from nerfdet_jax.data import scannet
+from nerfdet_jax.data import transforms
 
 log = logging.getLogger(__name__)
 
@@ -41,16 +41,12 @@ CAPTURE_HELP = """one scene in the ScanNet posed-images layout (README, "Your ow
   optional DIR/NNNNN.png (uint16 depth in mm), DIR/intrinsic.txt (3x3 or 4x4, at the jpg resolution)"""
 
 CENTER_GRID_RULES = ('none', 'cameras', 'depth')
-# Camera centres spread over more than this (metres) are not one room: millimetres or centimetres.
-MAX_CAMERA_SPREAD_M = 100.0
-# Median over cameras of camera-up . world-z below this: the cameras are not upright in a z-up world.
-MIN_UPRIGHT = 0.3
 # The principal point must lie in this central band of each image side (fraction of width / height); a
 # principal point outside it (or outside the image) means intrinsics of another resolution.
 PRINCIPAL_POINT_BAND = (0.3, 0.7)
 
 
-class CaptureError(ValueError):
+class CaptureError(scannet.SceneDataError):
   """A custom capture that cannot be used as it is; the message says what to change."""
 
 
@@ -58,25 +54,6 @@ class CaptureError(ValueError):
 
 def _natural_key(name: str):
   return [int(part) if part.isdigit() else part for part in re.split(r'(\d+)', name)]
-
-
-def jpeg_size(data: bytes) -> tuple[int, int] | None:
-  """(height, width) from a JPEG's start-of-frame header, without decoding; None if none is found."""
-  position = 2
-  while position + 9 <= len(data):
-    if data[position] != 0xFF:
-      return None
-    marker = data[position + 1]
-    if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-      position += 2
-      continue
-    length = int.from_bytes(data[position + 2:position + 4], 'big')
-    # SOF0..SOF15 except DHT (C4), JPG (C8) and DAC (CC) carry the frame size.
-    if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-      return (int.from_bytes(data[position + 5:position + 7], 'big'),
-              int.from_bytes(data[position + 7:position + 9], 'big'))
-    position += 2 + length
-  return None
 
 
 def _read_intrinsics(path: str) -> np.ndarray:
@@ -152,45 +129,9 @@ def check_intrinsics(intrinsics: np.ndarray, image_hw: Sequence[int], where: str
         'of the matrix), or resize the frames to the intrinsics\' resolution.')
 
 
-def upright_score(cam2world: np.ndarray) -> float:
-  """Median over cameras of camera-up . world +z: about 1 for level cameras in a z-up world, < 0 when upside
-  down. cam2world: [F, 4, 4] with OpenCV axes (camera up is -y)."""
-  return float(np.median(-np.asarray(cam2world)[:, 2, 1]))
-
-
 def check_poses(cam2world: np.ndarray, where: str) -> None:
-  """Refuses poses in millimetres / centimetres, world-to-camera poses, and poses not upright in a z-up world.
-
-  cam2world: [F, 4, 4] as read. The unit check is the spread of the camera centres (> MAX_CAMERA_SPREAD_M). The
-  orientation check is `upright_score` (>= MIN_UPRIGHT: hand-held and robot cameras are roughly level): when the
-  poses fail it but their inverses pass, they are world-to-camera matrices (as given, the cameras point sideways
-  or upside down); when both fail, the world is not z-up or the camera axes are not OpenCV. (Whether cameras look
-  toward the centre of the capture is no test: real ScanNet cameras often look away from their mean position.)
-  """
-  centres = cam2world[:, :3, 3]
-  spread = float(np.max(np.ptp(centres, axis=0))) if len(centres) else 0.0
-  if spread > MAX_CAMERA_SPREAD_M:
-    raise CaptureError(
-        f'{where}: the camera positions spread over {spread:.0f} units, more than {MAX_CAMERA_SPREAD_M:.0f} m for '
-        'one room: the poses look like millimetres (or centimetres). Divide the translation (the last column of '
-        'the first three rows) of every NNNNN.txt by 1000 (or 100), so that it is in metres.')
-  given = upright_score(cam2world)
-  if given >= MIN_UPRIGHT:
-    return
-  inverted = upright_score(np.linalg.inv(cam2world))
-  if inverted >= MIN_UPRIGHT:
-    raise CaptureError(
-        f'{where}: the poses look like world-to-camera matrices: as given, the cameras point sideways or upside '
-        f'down (median camera-up . world-z = {given:.2f}), while their inverses are upright (= {inverted:.2f}; '
-        'level cameras give about 1). Write the camera-to-world pose into every NNNNN.txt, e.g. '
-        'np.savetxt(path, np.linalg.inv(world2cam)).')
-  raise CaptureError(
-      f'{where}: the cameras are not upright in a z-up world (median camera-up . world-z = {given:.2f}; level '
-      'cameras give about 1, and their inverses do not fit either). The world frame must have z up, and the camera '
-      'axes must be OpenCV (x right, y down, z forward). Exports with OpenGL camera axes (NeRFstudio / instant-ngp '
-      'transforms.json, ARKit, Polycam) need their camera y and z axes flipped and a y-up world turned to z-up; '
-      'frames stored rotated (portrait pictures with an EXIF orientation) need poses that match the stored pixels. '
-      'See the README, "Your own capture".')
+  """`scannet.check_poses` raising CaptureError: millimetres, world-to-camera poses, cameras not upright."""
+  scannet.check_poses(cam2world, where, CaptureError)
 
 
 def check_frame_count(num_frames: int, n_images: int, n_targets: int, where: str) -> None:
@@ -248,11 +189,11 @@ def frame_points(record: scannet.SceneRecord, indices: Sequence[int], max_points
   """
   all_points, all_colors = [], []
   for index in indices:
-    depth_mm = pipeline.decode_depth_png(record.depth[index]) if record.depth[index] else None
+    depth_mm = transforms.decode_depth_png(record.depth[index]) if record.depth[index] else None
     if depth_mm is None:
       continue
-    color_hw = jpeg_size(record.frames[index])
-    image = pipeline.decode_jpeg(record.frames[index]) if colors or color_hw is None else None
+    color_hw = scannet.jpeg_size(record.frames[index])
+    image = transforms.decode_jpeg(record.frames[index]) if colors or color_hw is None else None
     if color_hw is None:
       color_hw = image.shape[:2]
     depth_h, depth_w = depth_mm.shape
@@ -329,7 +270,7 @@ def make_capture_batch(config, folder: str) -> tuple[dict, dict]:
   d = config.data
   n_images, n_targets = int(d.eval_n_images), int(d.eval_target_views)
   check_frame_count(num_frames, n_images, n_targets, folder)
-  sizes = {jpeg_size(jpg) for jpg in record.frames}
+  sizes = {scannet.jpeg_size(jpg) for jpg in record.frames}
   if None in sizes or len(sizes) != 1:
     shown = ', '.join(f'{w}x{h}' for h, w in sorted(s for s in sizes if s)) or 'none'
     raise CaptureError(f'{folder}: the frames must share one resolution (one intrinsic.txt serves them all); '
@@ -346,14 +287,14 @@ def make_capture_batch(config, folder: str) -> tuple[dict, dict]:
   origin = grid_origin(rule, d.origin, record.cam2world, centring_points, folder)
 
   # A capture without depth gets zero target depth without the pipeline's warning about it.
-  options = dataclasses.replace(pipeline.scene_options(config, train=False),
+  options = dataclasses.replace(transforms.scene_options(config, train=False),
                                 origin=tuple(float(v) for v in origin),
                                 use_depth=bool(d.use_depth) and any(record.depth[i] for i in chosen))
-  example = pipeline.make_scene_example({
+  example = transforms.make_scene_example({
       'scene_id': record.scene_id, 'frames': [record.frames[i] for i in chosen],
       'depth': [record.depth[i] for i in chosen], 'cam2world': record.cam2world[chosen],
       'intrinsics': record.intrinsics, 'boxes': np.zeros((0, 6), np.float32),
-      'box_nyu40_ids': np.zeros((0,), np.int32)}, options, pipeline.eval_rng(d.eval_seed, record.scene_id))
+      'box_nyu40_ids': np.zeros((0,), np.int32)}, options, transforms.eval_rng(d.eval_seed, record.scene_id))
 
   # Which chosen frame each view is: the pipeline draws the target split itself; match the poses back.
   chosen_w2c = np.linalg.inv(record.cam2world[chosen])

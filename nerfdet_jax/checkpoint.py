@@ -9,16 +9,21 @@ Layout of a workdir:
   metrics.jsonl, events.*     logs (train_lib)
 """
 
+import fcntl
 import json
 import os
+import socket
+import time
 from typing import Any
 
+from absl import logging
 import grain
 import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
 from nerfdet_jax import config_defaults
+from nerfdet_jax import errors
 from nerfdet_jax import files
 
 CONFIG_FILE = 'config.json'
@@ -26,19 +31,83 @@ CHECKPOINT_DIR = 'checkpoints'
 BEST_DIR = 'best'
 BEST_METRIC = 'mAP_0.25'
 
-# Fields that may differ between a run and its resumption: where things live, how often to log or save, how to
-# evaluate. Any other difference (model, data, optimiser, schedule) makes the checkpoint incompatible.
-RESUMABLE_PREFIXES = (
-    'data.root', 'data.data_dir', 'data.worker_count', 'data.worker_buffer_size', 'train.log_every',
-    'train.checkpoint_every', 'train.keep_checkpoints', 'train.eval_every_epochs', 'train.eval_max_scenes',
-    'train.coordinator_address', 'train.num_processes', 'train.process_id', 'train.num_steps', 'train.cpu_devices',
-    'eval.', 'model.backbone.pretrained')
+# Fields that may differ between a run and its resumption: the whole `runtime` section (devices, processes,
+# workers, logging and checkpoint cadence), the evaluation settings, where the data and the pretrained weights
+# live, and how long to train and how often to evaluate. Any other difference (model, data, optimiser, schedule)
+# makes the checkpoint incompatible.
+RESUMABLE_PREFIXES = ('runtime.', 'eval.', 'data.root', 'data.data_dir', 'model.backbone.pretrained',
+                      'train.num_steps', 'train.eval_every_epochs', 'train.eval_max_scenes')
 # Fields that change the parameter tree or what a parameter means: eval refuses a --config that differs here.
-MODEL_PREFIXES = ('model.', 'nerf.', 'head.n_classes', 'data.class_names', 'data.image_size')
+MODEL_PREFIXES = ('model.', 'nerf.', 'data.class_names', 'data.image_size')
+# Saved configs of older runs: fields that moved (old name -> new name) and fields now derived from others.
+_MOVED_FIELDS = {f'{section}.{name}': f'runtime.{name}' for section, names in (
+    ('train', ('cpu_devices', 'coordinator_address', 'num_processes', 'process_id', 'log_every', 'checkpoint_every',
+               'keep_checkpoints')),
+    ('data', ('worker_count', 'worker_buffer_size'))) for name in names}
 
 
-class IncompatibleCheckpointError(ValueError):
+class IncompatibleCheckpointError(errors.UserError, ValueError):
   pass
+
+
+class CorruptCheckpointError(errors.UserError, ValueError):
+  """Checkpoint files that cannot be read back (truncated, deleted, another format)."""
+
+
+class WorkdirBusyError(errors.UserError, RuntimeError):
+  """Another training holds the workdir's lock."""
+
+
+def _first_line(error: BaseException) -> str:
+  text = str(error).strip().splitlines()
+  return f'{type(error).__name__}: {text[0][:200]}' if text else type(error).__name__
+
+
+LOCK_FILE = 'train.lock'
+
+
+class WorkdirLock:
+  """An exclusive lock on a workdir for one training (process 0 takes it; a context manager).
+
+  The lock is an `fcntl.flock` on <workdir>/train.lock, which the kernel releases when its holder dies, so a lock
+  file left by a killed run is stale by construction: the next run takes it (and says whose it was). The file
+  holds the holder's host, pid and start time for the message a second run prints."""
+
+  def __init__(self, workdir: str):
+    self.path = os.path.join(workdir, LOCK_FILE)
+    self._file = None
+
+  def __enter__(self) -> 'WorkdirLock':
+    if jax.process_index() != 0:
+      return self
+    files.ensure_writable_dir(os.path.dirname(self.path), 'The workdir', 'choose another --workdir.')
+    handle = open(self.path, 'a+')  # pylint: disable=consider-using-with
+    try:
+      fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      handle.seek(0)
+      holder = handle.read().strip() or 'unknown'
+      handle.close()
+      raise WorkdirBusyError(f'{os.path.dirname(self.path)} is in use by another training ({holder}); wait for '
+                             'it to finish, or train into another --workdir.') from None
+    handle.seek(0)
+    previous = handle.read().strip()
+    if previous:
+      logging.info('%s: a lock of a run that has ended (%s) was left; taking it.', self.path, previous)
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f'host {socket.gethostname()}, pid {os.getpid()}, since {time.strftime("%Y-%m-%d %H:%M:%S")}\n')
+    handle.flush()
+    self._file = handle
+    return self
+
+  def __exit__(self, *exc) -> None:
+    if self._file is not None:
+      self._file.seek(0)
+      self._file.truncate()
+      fcntl.flock(self._file, fcntl.LOCK_UN)
+      self._file.close()
+      self._file = None
 
 
 def _plain(value: Any) -> Any:
@@ -103,31 +172,52 @@ def write_config(workdir: str, config: ml_collections.ConfigDict) -> None:
 
 
 def read_config_dict(workdir: str) -> dict | None:
+  """The saved config.json of `workdir` in today's layout (`migrate_config_dict`), or None when there is none."""
   path = os.path.join(workdir, CONFIG_FILE)
   if not os.path.exists(path):
     return None
   with open(path) as f:
-    return json.load(f)
+    return migrate_config_dict(json.load(f), path)
+
+
+def migrate_config_dict(saved: dict, source: str = 'the saved config') -> dict:
+  """A config dict saved by an older version in today's layout: the runtime fields moved from `train` / `data` to
+  `runtime`; `head.n_classes` dropped (the class count is len(data.class_names)) after checking it agrees."""
+  saved = json.loads(json.dumps(saved))        # a deep copy
+  for old, new in _MOVED_FIELDS.items():
+    section, name = old.split('.')
+    if name in saved.get(section, {}):
+      saved.setdefault('runtime', {}).setdefault(new.split('.')[1], saved[section].pop(name))
+  head = saved.get('head', {})
+  if 'n_classes' in head:
+    n_classes, names = head.pop('n_classes'), saved.get('data', {}).get('class_names')
+    if names is not None and n_classes != len(names):
+      raise IncompatibleCheckpointError(
+          f'{source}: head.n_classes is {n_classes} but data.class_names has {len(names)} names; the file is '
+          'inconsistent (edited by hand?): make the two agree.')
+  return saved
 
 
 def load_run_config(workdir: str) -> ml_collections.ConfigDict:
   """The config a run was trained with, as a locked ConfigDict (lists restored to tuples)."""
   saved = read_config_dict(workdir)
   if saved is None:
-    raise FileNotFoundError(f'{os.path.join(workdir, CONFIG_FILE)} not found: is {workdir!r} a training workdir? '
-                            'Pass --config to evaluate a checkpoint without its config.')
+    raise errors.MissingInputError(
+        f'{os.path.join(workdir, CONFIG_FILE)} not found: is {workdir!r} a training workdir? '
+        'Pass --config to evaluate a checkpoint without its config.')
   config = ml_collections.ConfigDict(_tuples(saved))
   config.lock()
   return config
 
 
 # Sections whose fields a run saved before they existed gets from `base_config` (the original's values, which is
-# what those runs computed: every later model / NeRF field defaults to the original's behaviour).
-_BACKFILLED_SECTIONS = ('eval', 'model', 'nerf')
+# what those runs computed: every later model / NeRF field defaults to the original's behaviour; runtime fields
+# change nothing a run computes).
+_BACKFILLED_SECTIONS = ('eval', 'model', 'nerf', 'runtime')
 
 
 def with_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """`config` with any config.eval / model / nerf field it lacks (a run saved before the field existed) set to
+  """`config` with any config.eval / model / nerf / runtime field it lacks (a run saved before the field existed) set to
   its `base_config` value."""
   defaults = config_defaults.base_config()
   missing = [(section, key) for section in _BACKFILLED_SECTIONS for key in defaults[section]
@@ -141,10 +231,21 @@ def with_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDic
   return config
 
 
+def checkpoint_steps(workdir: str) -> list[int]:
+  """The steps of the checkpoint folders under <workdir>/checkpoints (complete or not), ascending."""
+  folder = os.path.join(workdir, CHECKPOINT_DIR)
+  if not os.path.isdir(folder):
+    return []
+  return sorted(int(name) for name in os.listdir(folder) if name.isdigit())
+
+
 def check_resumable(workdir: str, config: ml_collections.ConfigDict) -> None:
-  """Refuses to resume a run whose saved config differs from `config` in anything but RESUMABLE_PREFIXES."""
+  """Refuses to resume a run whose saved config differs from `config` in anything but RESUMABLE_PREFIXES.
+
+  Only a run that has checkpointed is compared: the config.json of a run that stopped before its first checkpoint
+  describes nothing that could be resumed, and the new run replaces it."""
   saved = read_config_dict(workdir)
-  if saved is None:
+  if saved is None or not checkpoint_steps(workdir):
     return
   diff = diff_configs(saved, config_dict(config))
   if diff:
@@ -189,6 +290,31 @@ class RunCheckpoints:
         state=ocp.args.StandardRestore(abstract_state), data=grain.checkpoint.CheckpointRestore(data_iterator)))
     return restored['state']
 
+  def restore_latest_intact(self, abstract_state: Any, data_iterator: Any) -> tuple[int | None, Any]:
+    """(step, state) of the newest checkpoint that restores, the data iterator set to its position; (None, None)
+    when there is none. An unreadable checkpoint (a truncated or deleted file) is named in a warning and moved to
+    <workdir>/corrupt_checkpoints/<step> (so a later save of that step does not collide), and the one before it
+    is tried. Raises CorruptCheckpointError when checkpoints exist and none restores."""
+    steps = sorted(self.latest.all_steps(), reverse=True)
+    failures = []
+    for step in steps:
+      try:
+        return step, self.restore(step, abstract_state, data_iterator)
+      except Exception as error:  # pylint: disable=broad-except   # orbax / TensorStore raise many kinds
+        reason = _first_line(error)
+        failures.append(f'step {step}: {reason}')
+        logging.warning('Checkpoint %s cannot be restored (%s); trying an older one.', self.path(step), reason)
+        if jax.process_index() == 0:
+          aside = os.path.join(self.workdir, 'corrupt_checkpoints')
+          os.makedirs(aside, exist_ok=True)
+          os.rename(self.path(step), os.path.join(aside, f'{step}.{int(time.time())}'))
+        self.latest.reload()
+    if failures:
+      raise CorruptCheckpointError(
+          f'No checkpoint of {self.workdir} can be restored ({"; ".join(failures)}); they were moved to '
+          f'{os.path.join(self.workdir, "corrupt_checkpoints")}. Start again in a new --workdir.')
+    return None, None
+
   def save_best(self, step: int, state: Any, metrics: dict[str, float]) -> bool:
     """Saves `state` under best/ if metrics[BEST_METRIC] beats the best so far; returns whether it did."""
     previous = self.best_metric()
@@ -215,8 +341,8 @@ def resolve_checkpoint(ckpt: str) -> tuple[str, str]:
   """`--ckpt` (a workdir, its checkpoints/ or best/ folder, or one step folder) -> (workdir, state directory)."""
   ckpt = os.path.abspath(os.path.expanduser(ckpt))
   if not os.path.exists(ckpt):
-    raise FileNotFoundError(f'--ckpt={ckpt!r} does not exist. Pass a training workdir (runs/NAME) or one '
-                            'of its checkpoint step folders (runs/NAME/checkpoints/STEP).')
+    raise errors.MissingInputError(f'--ckpt={ckpt!r} does not exist. Pass a training workdir (runs/NAME) or one '
+                                   'of its checkpoint step folders (runs/NAME/checkpoints/STEP).')
   if os.path.isdir(os.path.join(ckpt, 'state')):
     return os.path.dirname(os.path.dirname(ckpt)), os.path.join(ckpt, 'state')
   folder = ckpt
@@ -225,7 +351,7 @@ def resolve_checkpoint(ckpt: str) -> tuple[str, str]:
   steps = sorted(int(name) for name in os.listdir(folder) if name.isdigit()
                  and os.path.isdir(os.path.join(folder, name, 'state')))
   if not steps:
-    raise FileNotFoundError(f'No checkpoint found under {folder!r} (expected <step>/state folders).')
+    raise errors.MissingInputError(f'No checkpoint found under {folder!r} (expected <step>/state folders).')
   workdir = ckpt if folder != ckpt else os.path.dirname(folder)
   return workdir, os.path.join(folder, str(steps[-1]), 'state')
 
@@ -235,11 +361,20 @@ def restore_variables(state_dir: str) -> dict:
   whatever the device layout it was saved from (a 4-GPU run evaluates on one CPU)."""
   state_dir = os.path.abspath(os.path.expanduser(state_dir))
   checkpointer = ocp.StandardCheckpointer()
-  metadata = checkpointer.metadata(state_dir)
-  tree = getattr(metadata, 'item_metadata', metadata)
-  tree = getattr(tree, 'tree', tree)
-  device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-  target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
-  restored = checkpointer.restore(state_dir, target)
+  try:
+    metadata = checkpointer.metadata(state_dir)
+    tree = getattr(metadata, 'item_metadata', metadata)
+    tree = getattr(tree, 'tree', tree)
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
+    restored = checkpointer.restore(state_dir, target)
+  except Exception as error:  # pylint: disable=broad-except   # orbax / TensorStore raise many kinds
+    step_dir = os.path.dirname(state_dir)
+    run_dir = os.path.dirname(step_dir)
+    others = [str(step) for step in checkpoint_steps(os.path.dirname(run_dir))
+              if os.path.join(run_dir, str(step)) != step_dir] if os.path.basename(run_dir) == CHECKPOINT_DIR else []
+    where = (f'Other checkpoints of this run: steps {", ".join(others)} (--ckpt={run_dir}/STEP).' if others
+             else 'The run has no other checkpoint.')
+    raise CorruptCheckpointError(f'{state_dir} cannot be restored ({_first_line(error)}). {where}') from None
   return {'params': restored['params'], 'batch_stats': restored.get('batch_stats', {}),
           'step': int(restored['step'])}

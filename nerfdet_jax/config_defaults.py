@@ -8,6 +8,8 @@ from collections.abc import Callable
 
 import ml_collections
 
+from nerfdet_jax import errors
+
 SCANNET_CLASSES = (
     'cabinet', 'bed', 'chair', 'sofa', 'table', 'door', 'window', 'bookshelf', 'picture', 'counter', 'desk',
     'curtain', 'refrigerator', 'showercurtrain', 'toilet', 'sink', 'bathtub', 'garbagebin')
@@ -19,8 +21,8 @@ def base_config() -> ml_collections.ConfigDict:
   """The full config tree with the released R50 low-res values. Other configs start from this."""
   c = ml_collections.ConfigDict()
   c.seed = 0
-  # PRNG implementation of the run's keys. 'rbg' compiles ~3x faster than 'threefry2x32' on CPU (model init
-  # is dominated by it) and is deterministic on a given backend; its streams may differ across backends.
+  # PRNG implementation of the run's keys. 'rbg' compiles faster than 'threefry2x32' on CPU
+  # (benchmarks/HISTORY.md) and is deterministic on a given backend; its streams may differ across backends.
   c.rng_impl = 'rbg'
 
   # ------------------------------------------------------------------ data
@@ -43,8 +45,6 @@ def base_config() -> ml_collections.ConfigDict:
   d.max_boxes = 64                      # boxes padded to this many (ScanNet val max is 55 in 18 classes)
   d.use_depth = False                   # load target-view depth (needed by nerf.depth_supervision)
   d.repeat = 6                          # RepeatDataset(times=6): one "epoch" is 6 passes over the scenes
-  d.worker_count = 2                    # grain worker processes (0 = in the main process)
-  d.worker_buffer_size = 2
   d.shuffle = True
   # Procedural rooms (data.name = 'synthetic_rooms'); ignored for ScanNet.
   d.synthetic = ml_collections.ConfigDict()
@@ -70,9 +70,9 @@ def base_config() -> ml_collections.ConfigDict:
   m.voxel_size = (0.16, 0.16, 0.2)      # metres
   m.neck_channels = 128                 # FastIndoorImVoxelNeck out_channels
   m.neck_blocks = (1, 1, 1)
-  m.conv3d_impl = 'auto'                # 'auto' (per backend and shape) or one of models/conv3d.CONV_IMPLS: 'xla',
+  m.conv3d_impl = 'auto'                # 'auto' (per backend and shape) or one of models/layers.CONV_IMPLS: 'xla',
                                         # 'slices', 'stack2d', 'im2col', 'taps', 'winograd', 'winograd4' (the same
-                                        # function up to float rounding; tests/test_conv3d.py)
+                                        # function up to float rounding; tests/test_layers.py)
   m.lift_remat = True                   # jax.checkpoint on the per-view lifting body
   m.use_opacity = True                  # G-MLP opacity weighting of the volume (off in the baseline)
   m.opacity_mode = 'gate'               # how the opacity reaches the detector: 'gate' (the original: the neck reads
@@ -145,7 +145,6 @@ def base_config() -> ml_collections.ConfigDict:
 
   # ------------------------------------------------------------------ detection head
   c.head = h = ml_collections.ConfigDict()
-  h.n_classes = len(SCANNET_CLASSES)
   h.limit = 27                          # level choice: coarsest level with >= 27 interior locations
   h.centerness_topk = 18
   h.focal_alpha = 0.25
@@ -175,17 +174,25 @@ def base_config() -> ml_collections.ConfigDict:
   # ------------------------------------------------------------------ training loop
   c.train = t = ml_collections.ConfigDict()
   t.scenes_per_device = 1
-  t.cpu_devices = 0                     # > 0: split the host CPU into this many JAX devices (data-parallel on
-                                        # CPU cores; XLA's CPU convolutions use few threads each). 0: JAX default
   t.num_steps = -1                      # -1: derived from optim.epochs, data.repeat, dataset size, global batch
-  t.log_every = 50
-  t.checkpoint_every = 1000
-  t.keep_checkpoints = 3
   t.eval_every_epochs = 1               # periodic evaluation; 0 = only at the end
   t.eval_max_scenes = -1                # -1: the whole validation split
-  t.coordinator_address = ''            # multi-host: 'host:port' (or set JAX_COORDINATOR_ADDRESS)
-  t.num_processes = 1
-  t.process_id = 0
+
+  # ------------------------------------------------------------------ runtime
+  # Where and how a run executes, not what it learns: a run resumes with any of these changed (the resume check
+  # ignores the whole section), and train.py / eval.py set up devices and processes from them before anything
+  # else. (The global batch is train.scenes_per_device x the device count, so cpu_devices does change it.)
+  c.runtime = r = ml_collections.ConfigDict()
+  r.cpu_devices = 0                     # > 0: split the host CPU into this many JAX devices (data-parallel on
+                                        # CPU cores; XLA's CPU convolutions use few threads each). 0: JAX default
+  r.coordinator_address = ''            # multi-host: 'host:port' (or set JAX_COORDINATOR_ADDRESS)
+  r.num_processes = 1
+  r.process_id = 0
+  r.worker_count = 2                    # grain worker processes (0 = in the main process)
+  r.worker_buffer_size = 2
+  r.log_every = 50                      # training steps between metric lines
+  r.checkpoint_every = 1000             # training steps between checkpoints (and one at the end)
+  r.keep_checkpoints = 3                # latest checkpoints kept (the best one is kept apart)
 
   # ------------------------------------------------------------------ evaluation
   c.eval = e = ml_collections.ConfigDict()
@@ -259,8 +266,8 @@ def apply_variants(c: ml_collections.ConfigDict, arg: str | None, config_file: s
     if apply_common_variant(c, variant):
       continue
     if variant not in own:
-      raise ValueError(f'Unknown variant {variant!r} of {config_file}; known: '
-                       f'{", ".join(COMMON_VARIANTS + tuple(own))} (comma-separated).')
+      raise errors.ConfigError(f'Unknown variant {variant!r} of {config_file}; known: '
+                               f'{", ".join(COMMON_VARIANTS + tuple(own))} (comma-separated).')
     own[variant](c)
   c.lock()
   return c

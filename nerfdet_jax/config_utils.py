@@ -5,6 +5,8 @@ import os
 
 import ml_collections
 
+from nerfdet_jax import errors
+
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -18,7 +20,7 @@ def load_config(spec: str, overrides: dict | None = None) -> ml_collections.Conf
   if not os.path.isabs(path) and not os.path.exists(path):
     path = os.path.join(REPO_ROOT, path)
   if not os.path.exists(path):
-    raise FileNotFoundError(f'Config file {spec.partition(":")[0]!r} not found (tried the cwd and {REPO_ROOT}).')
+    raise errors.MissingInputError(f'Config file {spec.partition(":")[0]!r} not found (tried the cwd and {REPO_ROOT}).')
   module_spec = importlib.util.spec_from_file_location('_nerfdet_config', path)
   module = importlib.util.module_from_spec(module_spec)
   module_spec.loader.exec_module(module)

@@ -53,6 +53,7 @@ import orbax.checkpoint as ocp
 
 from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import cli
+from nerfdet_jax import errors
 from nerfdet_jax import files
 from nerfdet_jax import pretrained
 from nerfdet_jax import torch_files
@@ -83,7 +84,7 @@ _HEAD = {'nerfdet': {'cls_conv': 'cls_conv', 'centerness_conv': 'centerness_conv
 _LEAF = {'kernel': 'weight', 'bias': 'bias', 'scale': 'weight', 'mean': 'running_mean', 'var': 'running_var'}
 
 
-class ConversionError(ValueError):
+class ConversionError(errors.UserError, ValueError):
   """A checkpoint that does not fit the configured model."""
 
 
@@ -232,7 +233,7 @@ def write_run(out: str, config: ml_collections.ConfigDict, variables: Mapping[st
   renames it into place; an existing `out` is refused. Returns the absolute path."""
   out = os.path.abspath(os.path.expanduser(out))
   if os.path.exists(out):
-    raise FileExistsError(f'--out={out} exists; choose a new folder (a converted run is never overwritten).')
+    raise errors.OutputExistsError(f'--out={out} exists; choose a new folder (a converted run is never overwritten).')
   os.makedirs(os.path.dirname(out), exist_ok=True)
   partial = f'{out}.partial-{os.getpid()}'
   shutil.rmtree(partial, ignore_errors=True)
@@ -286,4 +287,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

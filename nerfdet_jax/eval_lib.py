@@ -14,26 +14,25 @@ from jax.experimental import multihost_utils
 from jax.sharding import PartitionSpec as P
 
 from nerfdet_jax import boxes as boxes_lib
+from nerfdet_jax import errors
 from nerfdet_jax import files
 from nerfdet_jax import metrics
 from nerfdet_jax import novel_views
+from nerfdet_jax import objective
 from nerfdet_jax import pictures as pics
 from nerfdet_jax import sharding
-from nerfdet_jax import targets
 from nerfdet_jax.data import pipeline
 
 
 def detect_scene(outputs: dict, origin: jax.Array, config: ml_collections.ConfigDict) -> dict:
   """Decoded, NMS-ed detections of ONE scene from its head outputs (leading scene axis already indexed)."""
   h = config.head
-  n_levels = len(outputs['cls'])
-  level_pts = targets.level_points(origin, config.model.n_voxels, config.model.voxel_size, n_levels)
-  valid = targets.level_valid_masks(outputs['count'], n_levels)
+  geometry = objective.scene_geometry(origin, outputs['count'], config, len(outputs['cls']))
   return boxes_lib.decode_detections(
       [c.reshape(-1, c.shape[-1]).astype(jnp.float32) for c in outputs['cls']],
       [c.reshape(-1).astype(jnp.float32) for c in outputs['ctr']],
       [r.reshape(-1, 6).astype(jnp.float32) for r in outputs['reg']],
-      [p.reshape(-1, 3) for p in level_pts], [v.reshape(-1) for v in valid],
+      [p.reshape(-1, 3) for p in geometry.level_points], geometry.level_valid,
       nms_pre=h.nms_pre, score_thr=h.score_thr, iou_thr=h.iou_thr, max_outputs=h.max_outputs)
 
 
@@ -84,18 +83,18 @@ class Evaluator:
 
   def __init__(self, config: ml_collections.ConfigDict, model, mesh):
     if config.eval.nvs_protocol not in novel_views.NVS_PROTOCOLS:
-      raise ValueError(f'config.eval.nvs_protocol must be one of {novel_views.NVS_PROTOCOLS}, '
-                       f'got {config.eval.nvs_protocol!r}.')
+      raise errors.ConfigError(f'config.eval.nvs_protocol must be one of {novel_views.NVS_PROTOCOLS}, '
+                               f'got {config.eval.nvs_protocol!r}.')
     self.config, self.model, self.mesh = config, model, mesh
     self.detector = bool(config.model.detector)
     if not self.detector and not config.nerf.enabled:
-      raise ValueError('The model has neither a detector nor a NeRF branch: nothing to evaluate.')
+      raise errors.ConfigError('The model has neither a detector nor a NeRF branch: nothing to evaluate.')
     self.predict = make_predict_fn(config, model, mesh) if self.detector else None
     self.render = novel_views.make_render_fn(config, model) if config.nerf.enabled else None
 
   def __call__(self, variables: dict, *, split: str | None = None, max_scenes: int = -1, out_dir: str | None = None,
-               nvs: bool = False, logger=None, step: int | None = None,
-               visualize: int = 0) -> tuple[dict[str, Any], list[dict]]:
+               nvs: bool = False, logger=None, step: int | None = None, visualize: int = 0,
+               log_table: bool = True) -> tuple[dict[str, Any], list[dict]]:
     """Detection mAP (and NVS metrics when `nvs`) over the evaluation split.
 
     Returns (results, predictions): results holds the indoor_map keys (`mAP_0.25`, `<class>_AP_0.25`, ...);
@@ -104,6 +103,7 @@ class Evaluator:
     the first `visualize` scenes of process 0 into out_dir/visualize (`scene_pictures`) and, with `nvs`, the
     rendered views into out_dir/nvs. With a `logger` (train_lib.MetricLogger) and a `step`, the box overlay of the
     first scene is logged as the image 'val/boxes' at that step. A NeRF-only model is evaluated by its novel views.
+    The per-class AP table is logged unless `log_table` is False (eval.py prints it instead).
     """
     config, detector = self.config, self.detector
     split = split or config.data.val_split
@@ -178,7 +178,7 @@ class Evaluator:
       results['step'] = int(step)
     if out_dir and jax.process_index() == 0:
       write_results(out_dir, results, predictions, class_names)
-    if detector:
+    if detector and log_table:
       logging.info('\n%s', metrics.format_ap_table(results, class_names, tuple(config.eval.iou_thresholds)))
     return results, predictions
 

@@ -8,12 +8,14 @@ Intrinsics: 3x3 at the resolution of the image they go with. Pixel coordinates a
   image by (sx, sy) scales row 0 of K by sx and row 1 by sy; a feature map of stride s uses K scaled by 1/s.
 Rays: directions are not normalised; their camera-z component is 1, so the sample parameter t is camera depth.
 
-All functions are pure jnp, jittable and differentiable, and work on numpy inputs too.
+All functions but `look_at` are pure jnp, jittable and differentiable, and work on numpy inputs too; `look_at`
+builds cameras on the host (numpy, float64) for the room generator, the benchmarks and the tests.
 """
 
 from collections.abc import Sequence
 
 import jax.numpy as jnp
+import numpy as np
 
 Array = jnp.ndarray
 
@@ -106,3 +108,25 @@ def invert_rigid(matrix: Array) -> Array:
   top = jnp.concatenate([rot_t, inv_trans[..., None]], axis=-1)
   bottom = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 0.0, 1.0], matrix.dtype), top.shape[:-2] + (1, 4))
   return jnp.concatenate([top, bottom], axis=-2)
+
+
+def look_at(position, target, roll: float = 0.0) -> np.ndarray:
+  """cam2world [4, 4] (numpy float64) of an OpenCV camera at `position` [3] looking at `target` [3], world z up,
+  rolled by `roll` radians about its view axis (positive turns the image's x axis towards its y axis).
+
+  The camera's x axis is forward x z_world (horizontal: no roll at roll=0), y = forward x x points down.
+  The room generator's cameras are made by this function: its arithmetic is part of the generated data
+  (`data.synthetic.GENERATOR_VERSION`).
+  """
+  position = np.asarray(position, np.float64)
+  forward = np.asarray(target, np.float64) - position
+  forward /= np.linalg.norm(forward)
+  right = np.cross(forward, [0.0, 0.0, 1.0])
+  right /= np.linalg.norm(right)
+  down = np.cross(forward, right)
+  if roll:
+    cos, sin = np.cos(roll), np.sin(roll)
+    right, down = cos * right + sin * down, -sin * right + cos * down
+  pose = np.eye(4)
+  pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, position
+  return pose

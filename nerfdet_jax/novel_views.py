@@ -90,7 +90,7 @@ def evaluate_novel_views(config: ml_collections.ConfigDict, model, variables: di
                          max_scenes: int = -1, out_dir: str | None = None, render=None) -> dict[str, Any]:
   """The paper's novel-view protocol (IBRNet's), `config.eval.nvs_protocol = 'nearest'`: per scene,
   config.eval.nvs_novel_views novel views evenly spread over its frames, each rendered from the
-  config.eval.nvs_nearest_sources frames nearest to it (`pipeline.nearest_sources`); the metrics are averaged per
+  config.eval.nvs_nearest_sources frames nearest to it (`data.transforms.nearest_sources`); the metrics are averaged per
   scene, then over scenes. Runs on this process's first device; the model must have been built for that many
   source views (it is: the view count is only a shape). Returns {'nvs_nearest_<metric>': mean, 'nvs_nearest_scenes'}
   and writes the pictures into out_dir/nvs as `<scene>_novel<k>_view0.png` (`render_novel_views`).

@@ -5,6 +5,8 @@ NeRF branch computed in the step (not in the total): the PSNR of the training ra
 where the targets have depth, and the opacity of the observed voxels.
 """
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import ml_collections
@@ -22,13 +24,24 @@ def flatten_levels(outputs: dict) -> tuple[jax.Array, jax.Array, jax.Array]:
   return (cat(outputs['cls'], (num_classes,)), cat(outputs['ctr'], ()), cat(outputs['reg'], (6,)))
 
 
-def scene_geometry(origin: jax.Array, count: jax.Array, config: ml_collections.ConfigDict, n_levels: int):
-  """Per-level location points and valid masks for one scene, flattened and concatenated: ([N, 3], [N])."""
+class SceneGeometry(NamedTuple):
+  """Where the head's outputs of one scene are, and which of them count (`scene_geometry`)."""
+  level_points: list[jax.Array]       # per level [X_l, Y_l, Z_l, 3] world metres (`targets.level_points`)
+  level_valid: list[jax.Array]        # per level [X_l * Y_l * Z_l] bool, flattened like the head's outputs
+  points: jax.Array                   # [N, 3]: every level flattened, finest first
+  valid: jax.Array                    # [N] bool
+
+
+def scene_geometry(origin: jax.Array, count: jax.Array, config: ml_collections.ConfigDict,
+                   n_levels: int) -> SceneGeometry:
+  """The per-level location points and valid masks of one scene, for the losses and for decoding detections.
+
+  origin [3] is the grid centre, count [X, Y, Z] the level-0 view counts (`targets.level_valid_masks`)."""
   m = config.model
-  points = targets.level_points(origin, m.n_voxels, m.voxel_size, n_levels)
-  valid = targets.level_valid_masks(count, n_levels)
-  return (jnp.concatenate([p.reshape(-1, 3) for p in points]), jnp.concatenate([v.reshape(-1) for v in valid]),
-          points)
+  level_points = targets.level_points(origin, m.n_voxels, m.voxel_size, n_levels)
+  level_valid = [v.reshape(-1) for v in targets.level_valid_masks(count, n_levels)]
+  return SceneGeometry(level_points, level_valid, jnp.concatenate([p.reshape(-1, 3) for p in level_points]),
+                       jnp.concatenate(level_valid))
 
 
 def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict,
@@ -117,11 +130,12 @@ def _detection_terms(outputs: dict, batch: dict, config: ml_collections.ConfigDi
   cls_logits, ctr_logits, distances = flatten_levels(outputs)
 
   def one_scene(cls_s, ctr_s, reg_s, origin, count, boxes, labels, box_mask):
-    points, valid, level_pts = scene_geometry(origin, count, config, n_levels)
-    assigned = targets.assign_targets(level_pts, boxes, labels, box_mask, limit=h.limit, topk=h.centerness_topk)
+    geometry = scene_geometry(origin, count, config, n_levels)
+    assigned = targets.assign_targets(geometry.level_points, boxes, labels, box_mask, limit=h.limit,
+                                      topk=h.centerness_topk)
     return losses.detection_losses(cls_s.astype(jnp.float32), ctr_s.astype(jnp.float32),
-                                   reg_s.astype(jnp.float32), points, assigned, valid, alpha=h.focal_alpha,
-                                   gamma=h.focal_gamma, axis_name=axis_name)
+                                   reg_s.astype(jnp.float32), geometry.points, assigned, geometry.valid,
+                                   alpha=h.focal_alpha, gamma=h.focal_gamma, axis_name=axis_name)
 
   det = jax.vmap(one_scene)(cls_logits, ctr_logits, distances, batch['origin'], outputs['count'], batch['boxes'],
                             batch['labels'], batch['box_mask'])

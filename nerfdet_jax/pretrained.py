@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nerfdet_jax import errors
 from nerfdet_jax.models import resnet
 
 # Keys of a torchvision / timm state dict that the backbone has no use for.
@@ -35,7 +36,7 @@ _SKIPPED = re.compile(r'^(fc\.(weight|bias)|.*\.num_batches_tracked)$')
 _FLOAT_DTYPES = ('F16', 'F32', 'F64')
 
 
-class PretrainedWeightsError(ValueError):
+class PretrainedWeightsError(errors.UserError, ValueError):
   """A pretrained file that does not fit the configured backbone."""
 
 
@@ -186,8 +187,9 @@ def load_resnet(path: str, depth: int) -> dict:
   from safetensors import SafetensorError  # pylint: disable=import-outside-toplevel
   path = os.path.abspath(os.path.expanduser(str(path)))
   if not os.path.isfile(path):
-    raise FileNotFoundError(f'Pretrained backbone file {path!r} does not exist (config.model.backbone.pretrained). '
-                            'See the README, "Pretrained backbones", for how to save one.')
+    raise errors.MissingInputError(
+        f'Pretrained backbone file {path!r} does not exist (config.model.backbone.pretrained). '
+        'See the README, "Pretrained backbones", for how to save one.')
   try:
     with safe_open(path, framework='np') as handle:
       slices = {k: handle.get_slice(k) for k in handle.keys()}

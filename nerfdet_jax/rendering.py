@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 import jax
 import jax.numpy as jnp
 
+from nerfdet_jax import errors
 from nerfdet_jax import geometry
 from nerfdet_jax import lifting
 
@@ -153,11 +154,11 @@ def draw_rays(rng: Array, target_images: Array, target_intrinsics: Array, target
   n_views, height, width = target_images.shape[:3]
   crop_h, crop_w = height - 2 * margin, width - 2 * margin
   if crop_h <= 0 or crop_w <= 0:
-    raise ValueError(f'margin={margin} leaves no pixels in {height}x{width} target images: lower nerf.margin.')
+    raise errors.ConfigError(f'margin={margin} leaves no pixels in {height}x{width} target images: lower nerf.margin.')
   n_candidates = n_views * crop_h * crop_w
   if n_rays > n_candidates:
-    raise ValueError(f'n_rays={n_rays} exceeds the {n_candidates} candidate pixels of {n_views} target views '
-                     f'({crop_h}x{crop_w} each after the margin): lower nerf.n_rays.')
+    raise errors.ConfigError(f'n_rays={n_rays} exceeds the {n_candidates} candidate pixels of {n_views} target views '
+                             f'({crop_h}x{crop_w} each after the margin): lower nerf.n_rays.')
   keys = jax.random.uniform(rng, (n_candidates,), jnp.float32)
   if target_depth is not None:
     target_depth = jnp.asarray(target_depth)

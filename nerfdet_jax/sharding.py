@@ -12,6 +12,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
+from nerfdet_jax import errors
+
 DATA_AXIS = 'data'
 
 
@@ -28,11 +30,18 @@ def initialize_distributed(coordinator_address: str = '', num_processes: int = 1
   num_processes = int(os.environ.get('JAX_NUM_PROCESSES', num_processes))
   process_id = int(os.environ.get('JAX_PROCESS_ID', process_id))
   if num_processes < 1 or not 0 <= process_id < num_processes:
-    raise ValueError(f'Bad multi-host settings: process_id={process_id}, num_processes={num_processes}.')
+    raise errors.ConfigError(f'Bad multi-host settings: process_id={process_id}, num_processes={num_processes}.')
   jax.config.update('jax_cpu_collectives_implementation', 'gloo')
   logging.info('jax.distributed.initialize(%s, num_processes=%d, process_id=%d)', address, num_processes,
                process_id)
   jax.distributed.initialize(coordinator_address=address, num_processes=num_processes, process_id=process_id)
+
+
+def start_runtime(runtime) -> None:
+  """Devices and processes from `config.runtime`, before anything else touches JAX (train.py / eval.py mains):
+  the host CPU split into `cpu_devices` devices, then multi-host start-up when a coordinator is named."""
+  set_cpu_devices(int(runtime.cpu_devices))
+  initialize_distributed(runtime.coordinator_address, int(runtime.num_processes), int(runtime.process_id))
 
 
 def set_cpu_devices(count: int) -> None:
@@ -48,8 +57,9 @@ def set_cpu_devices(count: int) -> None:
   except RuntimeError:
     cpus = jax.devices('cpu')
     if len(cpus) != count and jax.default_backend() == 'cpu':
-      raise ValueError(f'config.train.cpu_devices={count} but JAX already started with {len(cpus)} CPU devices; '
-                       'set it before JAX starts (or set config.train.cpu_devices=0).') from None
+      raise errors.ConfigError(
+          f'config.runtime.cpu_devices={count} but JAX already started with {len(cpus)} CPU devices; '
+          'set it before JAX starts (or set config.runtime.cpu_devices=0).') from None
 
 
 def make_mesh(devices=None) -> Mesh:

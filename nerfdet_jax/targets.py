@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nerfdet_jax import boxes as boxes_lib
+from nerfdet_jax import errors
 from nerfdet_jax import geometry
 
 Array = jax.Array
@@ -23,8 +24,9 @@ Array = jax.Array
 def _check_divisible(shape: Sequence[int], n_levels: int, what: str) -> None:
   factor = 2 ** (n_levels - 1)
   if any(int(n) % factor for n in shape):
-    raise ValueError(f'{what} {tuple(int(n) for n in shape)} must be divisible by 2^(n_levels - 1) = {factor} '
-                     f'for {n_levels} head levels (the 3D neck halves the grid per level); change model.n_voxels.')
+    raise errors.ConfigError(
+        f'{what} {tuple(int(n) for n in shape)} must be divisible by 2^(n_levels - 1) = {factor} '
+        f'for {n_levels} head levels (the 3D neck halves the grid per level); change model.n_voxels.')
 
 
 def level_points(origin: Array, n_voxels: Sequence[int], voxel_size: Sequence[float],
@@ -142,8 +144,8 @@ def assign_targets(points: Sequence[Array], boxes: Array, labels: Array, box_mas
             'box_targets': jnp.zeros((num_points, 6), jnp.float32),
             'level_of_box': jnp.zeros((0,), jnp.int32)}
   if num_points < topk + 1:
-    raise ValueError(f'assign_targets needs at least topk + 1 = {topk + 1} locations, got {num_points}; '
-                     f'use a larger grid or a smaller head.centerness_topk.')
+    raise errors.ConfigError(f'assign_targets needs at least topk + 1 = {topk + 1} locations, got {num_points}; '
+                             f'use a larger grid or a smaller head.centerness_topk.')
   boxes = jnp.asarray(boxes, jnp.float32)
   box_mask = jnp.asarray(box_mask, bool)
   center, size = boxes[:, :3], boxes[:, 3:6]

@@ -25,8 +25,10 @@ from typing import Any
 import ml_dtypes
 import numpy as np
 
+from nerfdet_jax import errors
 
-class CheckpointFileError(ValueError):
+
+class CheckpointFileError(errors.UserError, ValueError):
   """A checkpoint file that cannot be read (not a checkpoint, truncated, or naming a forbidden global)."""
 
 

@@ -276,11 +276,15 @@ def steps_per_epoch(config: ml_collections.ConfigDict, num_train_scenes: int) ->
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
   """Trains (resuming from the latest checkpoint in `workdir`), evaluates as configured; returns the final
-  evaluation results."""
-  t = config.train
-  sharding.set_cpu_devices(t.cpu_devices)
-  sharding.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
+  evaluation results. Devices and processes are set up before (`sharding.start_runtime`, train.py's main).
+  One training per workdir: a second is refused while the first holds `checkpoint.WorkdirLock`."""
   workdir = os.path.abspath(os.path.expanduser(workdir))
+  with ckpt_lib.WorkdirLock(workdir):
+    return _train_and_evaluate(config, workdir)
+
+
+def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[str, Any]:
+  t, r = config.train, config.runtime
   ckpt_lib.check_resumable(workdir, config)
   ckpt_lib.write_config(workdir, config)
   mesh = sharding.make_mesh()
@@ -299,12 +303,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
 
   loader = pipeline.make_loader(config, 'train', train=True)
   data_iter = iter(loader)
-  checkpoints = ckpt_lib.RunCheckpoints(workdir, keep=t.keep_checkpoints)
-  start = checkpoints.latest_step()
+  checkpoints = ckpt_lib.RunCheckpoints(workdir, keep=r.keep_checkpoints)
+  start, state = checkpoints.restore_latest_intact(abstract_state(config, model, tx, mesh), data_iter)
   if start is None:
     state = init_state(config, model, tx, mesh)
   else:
-    state = checkpoints.restore(start, abstract_state(config, model, tx, mesh), data_iter)
     logging.info('Resumed from %s', checkpoints.path(start))
   step = int(jax.device_get(state.step))
 
@@ -321,8 +324,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict[
       state, metrics = train_step(state, batch)
       step += 1
       pending.append((step, metrics))
-      at_checkpoint = step % t.checkpoint_every == 0 or step == total_steps
-      if step % t.log_every == 0 or at_checkpoint:
+      at_checkpoint = step % r.checkpoint_every == 0 or step == total_steps
+      if step % r.log_every == 0 or at_checkpoint:
         host = _host_metrics(pending)
         pending = []
         for s, m in host:

@@ -2,6 +2,7 @@
 functions, grid placement by closed forms, depth back-projection against a naive loop, the errors for the mistakes
 users make (and none on real ScanNet poses), on the tiny synthetic rooms and the real ScanNet sample."""
 
+import logging
 import os
 import shutil
 
@@ -13,9 +14,9 @@ from nerfdet_jax import capture
 from nerfdet_jax import config_defaults
 from nerfdet_jax import config_utils
 from nerfdet_jax import geometry
-from nerfdet_jax.data import pipeline
 from nerfdet_jax.data import scannet
 from nerfdet_jax.data import synthetic
+from nerfdet_jax.data import transforms
 
 REAL_SCENE = 'scene0000_00'
 
@@ -88,8 +89,21 @@ def test_jpeg_size_reads_baseline_and_progressive_headers(rooms, scannet_mini_ro
     for name in sorted(os.listdir(folder)):
       if name.endswith('.jpg'):
         data = open(os.path.join(folder, name), 'rb').read()
-        assert capture.jpeg_size(data) == pipeline.decode_jpeg(data).shape[:2], name
-  assert capture.jpeg_size(b'\xff\xd8garbage') is None
+        assert scannet.jpeg_size(data) == transforms.decode_jpeg(data).shape[:2], name
+  assert scannet.jpeg_size(b'\xff\xd8garbage') is None
+  # Fill bytes (0xFF repeated) before a marker are legal (ITU T.81 B.1.1.2): OpenCV reads such a file, and so
+  # does the header parser. Three of them before every header segment's marker up to the frame header:
+  parts, position = [data[:2]], 2
+  while True:
+    marker = data[position + 1]
+    length = int.from_bytes(data[position + 2:position + 4], 'big')
+    parts.append(b'\xff\xff\xff' + data[position:position + 2 + length])
+    position += 2 + length
+    if marker in (0xC0, 0xC2):
+      break
+  filled = b''.join(parts) + data[position:]
+  assert len(filled) > len(data) and transforms.decode_jpeg(filled) is not None
+  assert scannet.jpeg_size(filled) == transforms.decode_jpeg(filled).shape[:2] == transforms.decode_jpeg(data).shape[:2]
 
 
 def test_capture_batch_is_the_pipeline_scene_of_the_chosen_frames(rooms, tmp_path):
@@ -103,7 +117,7 @@ def test_capture_batch_is_the_pipeline_scene_of_the_chosen_frames(rooms, tmp_pat
   assert sorted(info['source_frames'] + info['target_frames']) == info['frames']
   assert len(info['source_frames']) == 4 and info['source_frames'] == sorted(info['source_frames'])
   # The target split is the pipeline's evaluation draw for this scene name.
-  sources, targets = pipeline.sample_views(5, 5, 1, pipeline.eval_rng(config.data.eval_seed, 'room'))
+  sources, targets = transforms.sample_views(5, 5, 1, transforms.eval_rng(config.data.eval_seed, 'room'))
   assert info['target_frames'] == [info['frames'][i] for i in targets]
   assert info['source_frames'] == [info['frames'][i] for i in sources]
 
@@ -111,14 +125,14 @@ def test_capture_batch_is_the_pipeline_scene_of_the_chosen_frames(rooms, tmp_pat
   intrinsics = np.loadtxt(os.path.join(folder, 'intrinsic.txt'))[:3, :3]
   for key, names in (('', info['source_frames']), ('target_', info['target_frames'])):
     for v, stem in enumerate(names):
-      frame = pipeline.decode_jpeg(open(os.path.join(folder, f'{stem}.jpg'), 'rb').read())
-      image, scaled = pipeline.resize_and_pad(frame, intrinsics, (height, width))
+      frame = transforms.decode_jpeg(open(os.path.join(folder, f'{stem}.jpg'), 'rb').read())
+      image, scaled = transforms.resize_and_pad(frame, intrinsics, (height, width))
       np.testing.assert_array_equal(batch[f'{key}images'][0, v], image)
       np.testing.assert_allclose(batch[f'{key}intrinsics'][0, v], scaled, rtol=1e-6)
       np.testing.assert_allclose(batch[f'{key}world2cam'][0, v], np.linalg.inv(poses[stems.index(stem)]),
                                  atol=1e-5)
   depth = cv2.imread(os.path.join(folder, f'{info["target_frames"][0]}.png'), cv2.IMREAD_UNCHANGED)
-  np.testing.assert_array_equal(batch['target_depth'][0, 0], pipeline.resize_depth(depth, depth.shape, (height, width)))
+  np.testing.assert_array_equal(batch['target_depth'][0, 0], transforms.resize_depth(depth, depth.shape, (height, width)))
   np.testing.assert_array_equal(batch['origin'][0], np.float32(config.data.origin))
   assert batch['images'].shape == (1, 4, height, width, 3) and batch['target_images'].shape == (1, 1, height, width, 3)
   assert not batch['box_mask'].any() and batch['scene_valid'].tolist() == [True]
@@ -205,7 +219,7 @@ def test_frame_points_scale_the_intrinsics_to_the_depth_resolution(rooms, tmp_pa
   half_k = np.asarray(geometry.scale_intrinsics(record.intrinsics, 0.5, 0.5))
   want, pixels = capture.backproject_depth(full[::2, ::2] / 1000.0, half_k, record.cam2world[0])
   np.testing.assert_allclose(points, want, atol=1e-6)
-  image = pipeline.decode_jpeg(record.frames[0])
+  image = transforms.decode_jpeg(record.frames[0])
   # Depth pixel u is colour pixel 2u + 0.5, rounded half to even (OpenCV-style centres): 2u (even) here.
   np.testing.assert_array_equal(colors, image[2 * pixels[:, 1], 2 * pixels[:, 0]])
 
@@ -222,7 +236,7 @@ def _rotate_world(pose, rotation):
   return out @ pose
 
 
-def test_errors_for_the_mistakes_users_make(rooms, tmp_path):
+def test_errors_for_the_mistakes_users_make(rooms, tmp_path, caplog):
   config, root = rooms
   src = _scene_dir(root)
   # Intrinsics of a 3x, 2x or half as large image (2x puts the principal point just inside the image).
@@ -253,11 +267,14 @@ def test_errors_for_the_mistakes_users_make(rooms, tmp_path):
   few = _copy_scene(src, tmp_path / 'few', frames=['00000', '00003', '00006'])
   message = _error(config, few)
   assert 'has 3 usable frames, fewer than the 5 views' in message and 'eval_n_images=3' in message
-  # Frames of two resolutions.
+  # A frame of another resolution than the others: skipped (one intrinsic.txt serves them all) and named.
   mixed = _copy_scene(src, tmp_path / 'mixed')
   frame = cv2.imread(os.path.join(mixed, '00004.jpg'))
   cv2.imwrite(os.path.join(mixed, '00004.jpg'), cv2.resize(frame, (64, 48)))
-  assert 'one resolution' in _error(config, mixed) and '64x48' in _error(config, mixed)
+  caplog.set_level(logging.WARNING)
+  _, info = capture.make_capture_batch(config, mixed)
+  assert '00004' not in info['frames'] and len(info['frames']) == config.data.eval_n_images
+  assert any('00004.jpg (64x48)' in r.getMessage() for r in caplog.records)
   os.remove(os.path.join(mixed, 'intrinsic.txt'))
   assert 'intrinsic.txt is missing' in _error(config, mixed)
   assert 'does not exist' in _error(config, str(tmp_path / 'nowhere'))
@@ -279,7 +296,7 @@ def test_pose_checks_pass_real_and_generated_cameras_and_catch_their_inverses(sc
 
 def test_real_scannet_sample(scannet_mini_root):
   config = _config('', data__class_names=config_defaults.SCANNET_CLASSES,
-                   data__nyu40_ids=config_defaults.SCANNET_NYU40_IDS, head__n_classes=18, data__eval_n_images=3,
+                   data__nyu40_ids=config_defaults.SCANNET_NYU40_IDS, data__eval_n_images=3,
                    data__eval_target_views=0, data__image_size=(120, 160), data__use_depth=False,
                    eval__center_grid='cameras')
   folder = str(scannet_mini_root / 'posed_images' / REAL_SCENE)

@@ -59,13 +59,16 @@ def _assert_trees_equal(a, b, exact=True, **tol):
       np.testing.assert_allclose(np.asarray(x), np.asarray(y), **tol)
 
 
-RESUME_FLAGS = ('--config.train.checkpoint_every=2', '--config.train.log_every=2')
+RESUME_FLAGS = ('--config.runtime.checkpoint_every=2', '--config.runtime.log_every=2')
 
 
 @pytest.fixture(scope='module')
 def resumed_run(tmp_path_factory, data_flags):
   """A run stopped cleanly after 3 steps, then resumed by the same command with 6 steps."""
   workdir = tmp_path_factory.mktemp('cli_run') / 'run'
+  # The lock file of a run that was killed (no process holds it): stale, so the run takes it over.
+  workdir.mkdir()
+  (workdir / ckpt_lib.LOCK_FILE).write_text('host elsewhere, pid 999999, since 2026-01-01 00:00:00\n')
   first = _train(workdir, data_flags, '--config.train.num_steps=3', *RESUME_FLAGS)
   listing = sorted(os.listdir(workdir / 'checkpoints'), key=int)
   second = _train(workdir, data_flags, '--config.train.num_steps=6', *RESUME_FLAGS)
@@ -75,6 +78,8 @@ def resumed_run(tmp_path_factory, data_flags):
 def test_train_resume_refuse_and_evaluate(resumed_run, data_flags, tmp_path):
   workdir, first, second, listing = resumed_run
   assert listing == ['2', '3'] and 'Resumed' not in first.stderr
+  assert 'a lock of a run that has ended (host elsewhere, pid 999999' in first.stderr
+  assert (workdir / ckpt_lib.LOCK_FILE).read_text() == ''             # released at the end
   saved = json.loads((workdir / 'config.json').read_text())
   assert saved['data']['name'] == 'synthetic_rooms' and saved['train']['num_steps'] == 6
   assert any(name.startswith('events.out.tfevents.') for name in os.listdir(workdir))
@@ -150,15 +155,15 @@ def _free_port() -> int:
 
 
 def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
-  flags = ('--config.train.num_steps=2', '--config.train.checkpoint_every=2', '--config.train.log_every=1')
-  _train(tmp_path / 'one', data_flags, *flags, '--config.train.cpu_devices=2')
+  flags = ('--config.train.num_steps=2', '--config.runtime.checkpoint_every=2', '--config.runtime.log_every=1')
+  _train(tmp_path / 'one', data_flags, *flags, '--config.runtime.cpu_devices=2')
   port = _free_port()
   procs = []
   for index in range(2):
     env = _env(devices=1, JAX_COORDINATOR_ADDRESS=f'127.0.0.1:{port}', JAX_NUM_PROCESSES='2',
                JAX_PROCESS_ID=str(index))
     cmd = [sys.executable, os.path.join(REPO, 'train.py'), '--config=configs/synthetic.py:tiny',
-           f'--workdir={tmp_path / "two"}', *data_flags, *flags, '--config.train.cpu_devices=1']
+           f'--workdir={tmp_path / "two"}', *data_flags, *flags, '--config.runtime.cpu_devices=1']
     procs.append(subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                   text=True))
   outputs = [p.communicate(timeout=900) for p in procs]
@@ -182,3 +187,81 @@ def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
   ref = [json.loads(l)['train/total'] for l in (tmp_path / 'one' / 'metrics.jsonl').read_text().splitlines()
          if 'train/total' in json.loads(l)]
   np.testing.assert_allclose(losses, ref, rtol=1e-4)
+
+
+def _user_error(result) -> str:
+  """The stderr of a command that stopped on a user error: exit status 2, one message, no traceback."""
+  assert result.returncode == 2, (result.returncode, result.stderr[-3000:])
+  assert 'Traceback' not in result.stderr, result.stderr[-3000:]
+  return result.stderr
+
+
+def test_one_training_per_workdir(data_flags, tmp_path):
+  workdir = tmp_path / 'busy'
+  with ckpt_lib.WorkdirLock(str(workdir)):
+    stderr = _user_error(_train(workdir, data_flags, '--config.train.num_steps=1', check=False))
+  assert 'is in use by another training' in stderr and f'pid {os.getpid()}' in stderr
+  assert sorted(os.listdir(workdir)) == [ckpt_lib.LOCK_FILE]          # the refused run wrote nothing
+
+
+def test_a_run_that_never_checkpointed_does_not_block_its_rerun(tmp_path):
+  config = config_utils.load_config('configs/synthetic.py:tiny')
+  ckpt_lib.write_config(str(tmp_path), config)                        # a run that failed before step 1
+  other = config_utils.load_config('configs/synthetic.py:tiny', {'optim.lr': 0.5})
+  ckpt_lib.check_resumable(str(tmp_path), other)                       # nothing to resume: allowed
+  (tmp_path / 'checkpoints' / '2').mkdir(parents=True)
+  with pytest.raises(ckpt_lib.IncompatibleCheckpointError, match='optim.lr'):
+    ckpt_lib.check_resumable(str(tmp_path), other)
+
+
+def test_a_corrupt_checkpoint_is_named_and_resuming_falls_back(resumed_run, tmp_path):
+  import shutil  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax import sharding  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax import train_lib  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax.data import pipeline  # pylint: disable=import-outside-toplevel
+  workdir = tmp_path / 'run'
+  shutil.copytree(resumed_run[0], workdir)
+  steps = ckpt_lib.checkpoint_steps(str(workdir))
+  newest = steps[-1]
+  state_files = [p for p in (workdir / 'checkpoints' / str(newest) / 'state').rglob('*') if p.is_file()]
+  biggest = max(state_files, key=lambda p: p.stat().st_size)
+  biggest.write_bytes(biggest.read_bytes()[:biggest.stat().st_size // 2])          # truncated
+
+  result = subprocess.run([sys.executable, os.path.join(REPO, 'eval.py'),
+                           f'--ckpt={workdir / "checkpoints" / str(newest)}'], cwd=REPO, env=_env(),
+                          capture_output=True, text=True, timeout=600)
+  stderr = _user_error(result)
+  assert f'checkpoints/{newest}/state cannot be restored' in stderr
+  assert f'steps {", ".join(str(s) for s in steps[:-1])}' in stderr
+
+  # Resuming restores the newest intact checkpoint, and moves the corrupt one out of the way.
+  config = ckpt_lib.load_run_config(str(workdir))
+  model = train_lib.create_model(config)
+  spe = train_lib.steps_per_epoch(config, pipeline.num_scenes(config, 'train', train=True))
+  tx = train_lib.make_optimizer(config, train_lib.init_variables(config, model, abstract=True)['params'], spe)
+  mesh = sharding.make_mesh()
+  checkpoints = ckpt_lib.RunCheckpoints(str(workdir), keep=config.runtime.keep_checkpoints)
+  try:
+    step, state = checkpoints.restore_latest_intact(train_lib.abstract_state(config, model, tx, mesh),
+                                                    iter(pipeline.make_loader(config, 'train', train=True)))
+  finally:
+    checkpoints.close()
+  assert step == steps[-2] and int(state.step) == steps[-2]
+  assert ckpt_lib.checkpoint_steps(str(workdir)) == steps[:-1]
+  assert [name.split('.')[0] for name in os.listdir(workdir / 'corrupt_checkpoints')] == [str(newest)]
+
+
+def test_user_errors_are_one_message_without_a_traceback(data_flags, tmp_path):
+  # A grid the 3D neck cannot halve twice: refused before the first step, naming the field.
+  stderr = _user_error(_train(tmp_path / 'grid', data_flags, '--config.model.n_voxels=(18,16,8)', check=False))
+  assert 'config.model.n_voxels' in stderr
+  # eval.py on a folder that is not a run.
+  result = subprocess.run([sys.executable, os.path.join(REPO, 'eval.py'), f'--ckpt={tmp_path / "nothing"}'],
+                          cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
+  assert 'does not exist' in _user_error(result)
+  # prepare scannet on a folder that is not a dataset.
+  (tmp_path / 'not_a_dataset').mkdir()
+  result = subprocess.run([sys.executable, '-m', 'nerfdet_jax.data.prepare', 'scannet',
+                           f'--src={tmp_path / "not_a_dataset"}', f'--data_dir={tmp_path / "tfds"}'],
+                          cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
+  assert 'posed_images' in _user_error(result) and not (tmp_path / 'tfds').exists()

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from nerfdet_jax import geometry
 
@@ -74,3 +75,25 @@ def test_projection_gradient_matches_finite_difference():
   eps = 1e-3
   fd = np.array([(f(point + eps * e) - f(point - eps * e)) / (2 * eps) for e in np.eye(3, dtype=np.float32)])
   np.testing.assert_allclose(grad, fd, rtol=2e-2)
+
+
+def test_look_at_frame_and_roll():
+  position, target = np.array([1.0, -2.0, 1.5]), np.array([-0.5, 1.0, 0.4])
+  pose = geometry.look_at(position, target)
+  rot = pose[:3, :3]
+  np.testing.assert_allclose(rot.T @ rot, np.eye(3), atol=1e-12)
+  assert np.linalg.det(rot) == pytest.approx(1.0)
+  np.testing.assert_array_equal(pose[:3, 3], position)
+  np.testing.assert_array_equal(pose[3], [0, 0, 0, 1])
+  # The target lies on the optical axis: it projects onto the principal point, in front of the camera.
+  intrinsics = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+  pixel, depth = geometry.project_points(target[None], np.linalg.inv(pose), intrinsics)
+  np.testing.assert_allclose(pixel[0], [32, 24], atol=1e-4)
+  assert float(depth[0]) == pytest.approx(np.linalg.norm(target - position), rel=1e-6)
+  # No roll: the image x axis is horizontal and y points down (negative world z component).
+  assert abs(rot[2, 0]) < 1e-12 and rot[2, 1] < 0
+  # A roll of 90 degrees turns x onto the unrolled y, and y onto -x; the view axis stays.
+  rolled = geometry.look_at(position, target, np.pi / 2)
+  np.testing.assert_allclose(rolled[:3, 0], rot[:, 1], atol=1e-12)
+  np.testing.assert_allclose(rolled[:3, 1], -rot[:, 0], atol=1e-12)
+  np.testing.assert_allclose(rolled[:3, 2], rot[:, 2], atol=1e-12)

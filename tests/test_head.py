@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nerfdet_jax.models import conv3d
+from nerfdet_jax.models import layers
 from nerfdet_jax.models.head import ImVoxelHead
 
 SIZES = [(8, 8, 4), (4, 4, 2), (2, 2, 1)]
@@ -38,7 +38,7 @@ def test_shapes_shared_convs_and_scales():
   assert all(float(params[f'scale_{l}']) == 1.0 for l in range(3))
   # One set of conv weights serves every level: recompute level 2 with a reference convolution.
   x = features[2]
-  ref = lambda name: conv3d.conv3d_xla(x, params[name]['kernel'], 1, 1)
+  ref = lambda name: layers.conv3d_xla(x, params[name]['kernel'], 1, 1)
   np.testing.assert_allclose(out['ctr'][2], ref('centerness_conv')[..., 0], rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(out['cls'][2], ref('cls_conv') + params['cls_conv']['bias'], rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(out['reg'][2], np.exp(ref('reg_conv')), rtol=1e-5)

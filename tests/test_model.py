@@ -52,7 +52,8 @@ def test_forward_backward_every_level_every_loss(tiny):
   x, y, z = config.model.n_voxels
   assert shapes == [(x, y, z), (x // 2, y // 2, z // 2), (x // 4, y // 4, z // 4)]
   # Positives land on every level the boxes ask for, and the valid masks of all levels are non-empty.
-  config_points, valid, _ = objective.scene_geometry(batch['origin'][0], outputs['count'][0], config, 3)
+  geometry = objective.scene_geometry(batch['origin'][0], outputs['count'][0], config, 3)
+  config_points, valid = geometry.points, geometry.valid
   assert int(valid.sum()) > 0 and config_points.shape[0] == sum(a * b * c for a, b, c in shapes)
 
 

@@ -1,5 +1,5 @@
 """FastIndoorImVoxelNeck: shapes at the real grid, parameter count from the layer list, and the full wiring with
-PyTorch-style BatchNorm checked against an independent numpy re-implementation."""
+against an independent numpy re-implementation with PyTorch BatchNorm3d semantics."""
 
 import itertools
 
@@ -205,17 +205,3 @@ def test_grid_not_divisible_by_four_is_a_clear_error():
   neck = neck3d.FastIndoorImVoxelNeck(out_channels=4)
   with pytest.raises(ValueError, match=r'config\.model\.n_voxels'):
     neck.init(jax.random.key(0), np.zeros((1, 8, 6, 4, 2), np.float32), train=False)
-
-
-def test_batch_norm_module_matches_pytorch_formula():
-  x = np.random.default_rng(3).standard_normal((2, 3, 4, 5, 6)).astype(np.float32) * 2 + 1
-  bn = neck3d.BatchNorm()
-  variables = bn.init(jax.random.key(0), x, train=True)
-  # Init does not touch the running statistics.
-  np.testing.assert_array_equal(variables['batch_stats']['mean'], 0)
-  np.testing.assert_array_equal(variables['batch_stats']['var'], 1)
-  y, updates = bn.apply(variables, x, train=True, mutable=['batch_stats'])
-  flat = x.reshape(-1, 6).astype(np.float64)
-  np.testing.assert_allclose(y.reshape(-1, 6), (flat - flat.mean(0)) / np.sqrt(flat.var(0) + 1e-5), atol=1e-5)
-  np.testing.assert_allclose(updates['batch_stats']['mean'], 0.1 * flat.mean(0), rtol=1e-5)
-  np.testing.assert_allclose(updates['batch_stats']['var'], 0.9 + 0.1 * flat.var(0, ddof=1), rtol=1e-5)

@@ -14,6 +14,7 @@ from nerfdet_jax import objective
 from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
 from nerfdet_jax.data import pipeline
+from nerfdet_jax.data import transforms
 from nerfdet_jax.data import synthetic
 from tests.helpers import look_at
 
@@ -50,10 +51,10 @@ def test_nearest_sources_by_position_and_direction():
   cam2world = np.stack([np.linalg.inv(look_at(e, t)) for e, t in zip(eyes, looks)])
   # From frame 0: frame 4 (0.2 m, same direction), frame 1 (1 m), frame 3 (3 m), and frame 2 last: 0.5 m away
   # but looking the other way (pi radians).
-  np.testing.assert_array_equal(pipeline.nearest_sources(cam2world, 0, 4), [4, 1, 3, 2])
-  np.testing.assert_array_equal(pipeline.nearest_sources(cam2world, 0, 6), [4, 1, 3, 2, 4, 1])
+  np.testing.assert_array_equal(transforms.nearest_sources(cam2world, 0, 4), [4, 1, 3, 2])
+  np.testing.assert_array_equal(transforms.nearest_sources(cam2world, 0, 6), [4, 1, 3, 2, 4, 1])
   # Position only when the angle weighs nothing.
-  np.testing.assert_array_equal(pipeline.nearest_sources(cam2world, 0, 2, metres_per_radian=0.0), [4, 2])
+  np.testing.assert_array_equal(transforms.nearest_sources(cam2world, 0, 2, metres_per_radian=0.0), [4, 2])
 
 
 def _room_views(room, frames, size=(48, 64)):
@@ -135,7 +136,7 @@ def test_evaluate_novel_views_averages_per_scene(tiny, tmp_path):
 def test_second_evaluation_compiles_nothing(tiny, tmp_path):
   """The training loop keeps one Evaluator: its second call (new parameter values, same shapes) runs the programs
   compiled by the first, with detection, held-out views and the nearest-sources protocol all on."""
-  from jax import monitoring  # pylint: disable=g-import-not-at-top
+  from nerfdet_jax import compile_log  # pylint: disable=g-import-not-at-top
   from nerfdet_jax import sharding  # pylint: disable=g-import-not-at-top
   config = config_utils.load_config('configs/synthetic.py:tiny', {
       'data.root': tiny.data.root, 'data.data_dir': tiny.data.data_dir, 'eval.nvs_novel_views': 1,
@@ -143,24 +144,14 @@ def test_second_evaluation_compiles_nothing(tiny, tmp_path):
   model = train_lib.create_model(config)
   mesh = sharding.make_mesh()
   evaluator = eval_lib.Evaluator(config, model, mesh)
-  compiles = []
-
-  def on_event(event, duration, **kwargs):
-    del duration, kwargs
-    if event == '/jax/core/compile/backend_compile_duration':
-      compiles.append(event)
-
   first_variables, second_variables = (
       jax.device_put(train_lib.init_variables(config, model, seed=seed), sharding.replicated(mesh))
       for seed in (0, 1))
-  monitoring.register_event_duration_secs_listener(on_event)
-  try:
+  with compile_log.backend_compilations() as compiles:
     first, _ = evaluator(first_variables, max_scenes=2, nvs=True)
     assert compiles, 'the listener saw no compilation: it measures nothing'
     compiled_by_first = len(compiles)
     second, _ = evaluator(second_variables, max_scenes=2, nvs=True, out_dir=str(tmp_path))
-  finally:
-    monitoring.unregister_event_duration_listener(on_event)
   assert len(compiles) == compiled_by_first, f'{len(compiles) - compiled_by_first} compilations in the second call'
   assert {'mAP_0.25', 'nvs_psnr', 'nvs_nearest_psnr'} <= set(second)
   assert first['nvs_psnr'] != second['nvs_psnr']      # other parameters were evaluated, not a cached result

@@ -190,24 +190,24 @@ def test_the_original_variant_sets_every_switch():
 
 
 def test_height_ratio_intrinsics_scale_both_rows_by_the_heights():
-  from nerfdet_jax.data import pipeline  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax.data import transforms  # pylint: disable=import-outside-toplevel
   image = np.zeros((968, 1296, 3), np.uint8)
   intrinsics = np.array([[1169.6, 0, 646.3], [0, 1167.1, 489.9], [0, 0, 1]])
-  padded, per_axis = pipeline.resize_and_pad(image, intrinsics, (240, 320))
-  _, heights = pipeline.resize_and_pad(image, intrinsics, (240, 320), height_ratio=True)
+  padded, per_axis = transforms.resize_and_pad(image, intrinsics, (240, 320))
+  _, heights = transforms.resize_and_pad(image, intrinsics, (240, 320), height_ratio=True)
   assert padded.shape == (240, 320, 3)
   np.testing.assert_allclose(per_axis[0], intrinsics[0] * 320 / 1296)
   np.testing.assert_allclose(heights[0], intrinsics[0] * 239 / 968)
   np.testing.assert_allclose(heights[1], intrinsics[1] * 239 / 968)
   np.testing.assert_allclose(per_axis[1], heights[1])
-  assert pipeline.scene_options(_scannet_config('original'), train=False).height_ratio_intrinsics
-  assert not pipeline.scene_options(_scannet_config(), train=False).height_ratio_intrinsics
+  assert transforms.scene_options(_scannet_config('original'), train=False).height_ratio_intrinsics
+  assert not transforms.scene_options(_scannet_config(), train=False).height_ratio_intrinsics
 
 
 def test_frames_of_another_size_than_image_hw_are_refused(tmp_path):
-  from nerfdet_jax.data import pipeline  # pylint: disable=import-outside-toplevel
-  options = pipeline.scene_options(_scannet_config('original'), train=False)
+  from nerfdet_jax.data import transforms  # pylint: disable=import-outside-toplevel
+  options = transforms.scene_options(_scannet_config('original'), train=False)
   assert options.unpadded_hw == (239, 320)
-  assert pipeline.resize_shape(968, 1296, (240, 320)) == (239, 320)
-  assert pipeline.resize_shape(480, 640, (240, 320)) != options.unpadded_hw   # a 640 x 480 export: (240, 320)
-  assert pipeline.scene_options(_scannet_config(), train=False).unpadded_hw is None
+  assert transforms.resize_shape(968, 1296, (240, 320)) == (239, 320)
+  assert transforms.resize_shape(480, 640, (240, 320)) != options.unpadded_hw   # a 640 x 480 export: (240, 320)
+  assert transforms.scene_options(_scannet_config(), train=False).unpadded_hw is None

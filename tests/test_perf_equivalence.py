@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nerfdet_jax.models import conv3d as conv3d_lib
+from nerfdet_jax.models import layers
 from nerfdet_jax.models import head as head_lib
 from nerfdet_jax.models import resnet
 
@@ -33,14 +33,14 @@ CASES = [((2, 17, 23, 3), 8, 7, 2, 3), ((2, 15, 13, 8), 16, 3, 1, 1), ((1, 15, 1
          ((2, 9, 11, 8), 12, 1, 1, 0), ((1, 9, 11, 8), 12, 1, 2, 0), ((1, 30, 40, 16), 16, 3, 1, 1)]
 
 
-@pytest.mark.parametrize('impl', conv3d_lib.CONV2D_IMPLS)
+@pytest.mark.parametrize('impl', layers.CONV2D_IMPLS)
 @pytest.mark.parametrize('shape,cout,k,stride,padding', CASES)
 def test_conv2d_impls_match_lax_values_and_gradients(impl, shape, cout, k, stride, padding):
   rng = np.random.default_rng(0)
   x = jnp.asarray(rng.standard_normal(shape), jnp.float32)
   kernel = jnp.asarray(rng.standard_normal((k, k, shape[-1], cout)) / np.sqrt(k * k * shape[-1]), jnp.float32)
   expected, ref_vjp = jax.vjp(lambda a, b: _reference(a, b, stride, padding), x, kernel)
-  actual, vjp = jax.vjp(lambda a, b: conv3d_lib.conv2d(a, b, stride, padding, impl), x, kernel)
+  actual, vjp = jax.vjp(lambda a, b: layers.conv2d(a, b, stride, padding, impl), x, kernel)
   # F(4, 3)'s larger transform constants round ~8x more than a direct convolution (still ~1e-6 relative).
   rel = 2e-5 if impl == 'winograd4' else 5e-6
   _close(actual, expected, rel)
@@ -50,7 +50,7 @@ def test_conv2d_impls_match_lax_values_and_gradients(impl, shape, cout, k, strid
 
 
 def test_auto_conv2d_choice():
-  auto = conv3d_lib.auto_conv2d_impl
+  auto = layers.auto_conv2d_impl
   assert auto('gpu') == auto('tpu') == 'xla'
   assert auto('cpu', 3, 1, jnp.float32, (40, 60, 80)) == 'winograd4'
   assert auto('cpu', 3, 1, jnp.bfloat16, (40, 60, 80)) == 'winograd'
@@ -60,7 +60,7 @@ def test_auto_conv2d_choice():
 @pytest.mark.parametrize('k,stride,use_bias', [(3, 1, True), (7, 2, False), (1, 2, False)])
 def test_conv2d_module_equals_flax_conv(k, stride, use_bias):
   x = jnp.asarray(np.random.default_rng(1).standard_normal((2, 12, 14, 6)), jnp.float32)
-  ours = conv3d_lib.Conv2D(10, k, stride, padding=k // 2, use_bias=use_bias)
+  ours = layers.Conv2D(10, k, stride, padding=k // 2, use_bias=use_bias)
   params = ours.init(jax.random.key(0), x)
   theirs = nn.Conv(10, (k, k), (stride, stride), padding=[(k // 2, k // 2)] * 2, use_bias=use_bias,
                    precision=jax.lax.Precision.HIGHEST)
@@ -86,7 +86,7 @@ def test_head_fused_convolution_equals_three_convolutions():
   params = head.init(jax.random.key(0), levels)['params']
   out = head.apply({'params': params}, levels)
   for level, x in enumerate(levels):
-    conv = lambda name: conv3d_lib.conv3d(x, params[name]['kernel'], 1, 1, 'xla')
+    conv = lambda name: layers.conv3d(x, params[name]['kernel'], 1, 1, 'xla')
     np.testing.assert_allclose(out['ctr'][level], conv('centerness_conv')[..., 0], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(out['reg'][level], jnp.exp(params[f'scale_{level}'] * conv('reg_conv')),
                                rtol=1e-5, atol=1e-6)

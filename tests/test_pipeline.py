@@ -1,11 +1,13 @@
-"""The grain pipeline on the tiny synthetic rooms: the batch contract checked against the files on disk, view
-sampling, resizing, determinism, iterator restore (in-process and with worker processes), evaluation padding and
+"""The grain pipeline on the tiny synthetic rooms: the batch contract checked against the files on disk, determinism,
+iterator restore (in-process and with worker processes), evaluation padding and
 sharding, and the error paths."""
 
 import json
 import logging
 import os
+import pathlib
 import shutil
+import socket
 import subprocess
 import sys
 import textwrap
@@ -18,7 +20,7 @@ from nerfdet_jax import config_utils
 from nerfdet_jax import geometry
 from nerfdet_jax.data import builders
 from nerfdet_jax.data import pipeline
-from nerfdet_jax.data import synthetic
+from nerfdet_jax.data import transforms
 
 REPO = config_utils.REPO_ROOT
 
@@ -119,54 +121,6 @@ def test_batch_contract_matches_the_files(dirs):
   assert not eval_batch['target_depth'].any()
 
 
-def test_sample_views():
-  rng = np.random.default_rng(0)
-  seen = np.zeros(30, int)
-  for _ in range(200):
-    sources, targets = pipeline.sample_views(30, 12, 3, rng)
-    assert len(sources) == 9 and len(targets) == 3
-    assert len(np.unique(sources)) == 9 and len(np.unique(targets)) == 3
-    assert not set(sources) & set(targets)
-    assert np.all(np.diff(sources) > 0) and np.all(np.diff(targets) > 0)
-    seen[sources] += 1
-  assert np.all(seen > 0)
-  # Fewer frames than drawn: distinct targets first, then sources with replacement from the rest.
-  repeats = 0
-  for _ in range(50):
-    sources, targets = pipeline.sample_views(5, 12, 2, rng)
-    assert len(sources) == 10 and len(np.unique(targets)) == 2 and not set(sources) & set(targets)
-    assert np.all(np.diff(sources) >= 0)
-    repeats += len(np.unique(sources)) < len(sources)
-  assert repeats == 50
-  sources, targets = pipeline.sample_views(3, 5, 0, rng)
-  assert len(sources) == 5 and targets.shape == (0,)
-  with pytest.raises(ValueError, match='Scene lonely has 2 usable frames; it needs at least 3'):
-    pipeline.sample_views(2, 5, 2, rng, 'lonely')
-
-
-def test_resize_and_pad_match_the_original_sizes():
-  rng = np.random.default_rng(1)
-  image = rng.integers(0, 256, (968, 1296, 3), dtype=np.uint8)
-  k = np.array([[1169.6, 0, 646.3], [0, 1167.1, 489.9], [0, 0, 1]])
-  padded, scaled = pipeline.resize_and_pad(image, k, (240, 320))
-  assert padded.shape == (240, 320, 3) and np.all(padded[239] == 0)
-  np.testing.assert_array_equal(padded[:239], cv2.resize(image, (320, 239), interpolation=cv2.INTER_LINEAR))
-  np.testing.assert_allclose(scaled, np.asarray(geometry.scale_intrinsics(k, 320 / 1296, 239 / 968)), rtol=1e-6)
-  same, unscaled = pipeline.resize_and_pad(image[:480, :640], k, (480, 640))
-  np.testing.assert_array_equal(same, image[:480, :640])
-  np.testing.assert_array_equal(unscaled, k)
-  assert pipeline.resize_shape(480, 640, (240, 320)) == (240, 320)
-  assert pipeline.resize_shape(192, 256, (240, 320)) == (240, 320)      # upscaling keeps the ratio too
-  # Depth: nearest neighbour (no blending across the step), to the colour frame's resized size, zero padded.
-  depth = np.full((480, 640), 1500, np.uint16)
-  depth[:, 333:] = 4000
-  depth[10, 10] = 0
-  metres = pipeline.resize_depth(depth, (968, 1296), (240, 320))
-  assert metres.shape == (240, 320) and np.all(metres[239] == 0)
-  assert set(np.unique(metres[:239]).tolist()) <= {0.0, 1.5, 4.0}
-  np.testing.assert_allclose(metres[:239], cv2.resize(depth, (320, 239), interpolation=cv2.INTER_NEAREST) / 1000)
-
-
 def test_same_seed_same_batches_and_restore(dirs):
   config = _config(*dirs)
   first = _take(_loader(config), 5)
@@ -256,11 +210,11 @@ def test_bad_frames_in_a_draw_are_redrawn(dirs, caplog):
   record = dict(tfds.builder_from_directory(path).as_data_source('train')[0])
   record['frames'] = list(record['frames'])
   record['frames'][2] = b'\xff\xd8 not a jpeg \xff\xd9'
-  options = pipeline.scene_options(config, train=True)
+  options = transforms.scene_options(config, train=True)
   caplog.set_level(logging.WARNING)
   seen = set()
   for seed in range(6):
-    example = pipeline.make_scene_example(record, options, np.random.default_rng(seed))
+    example = transforms.make_scene_example(record, options, np.random.default_rng(seed))
     for w in list(example['world2cam']) + list(example['target_world2cam']):
       seen.add(int(np.argmin([np.abs(np.linalg.inv(c) - w).max() for c in record['cam2world']])))
   assert 2 not in seen and len(seen) >= 6
@@ -270,7 +224,7 @@ def test_bad_frames_in_a_draw_are_redrawn(dirs, caplog):
   few = dict(record, frames=record['frames'][3:6], depth=record['depth'][3:6], cam2world=record['cam2world'][3:6],
              scene_id=b'few_frames_scene')
   for seed in range(3):
-    example = pipeline.make_scene_example(few, options, np.random.default_rng(seed))
+    example = transforms.make_scene_example(few, options, np.random.default_rng(seed))
     assert example['images'].shape[0] == 4
   assert sum('few_frames_scene' in r.getMessage() and 'with replacement' in r.getMessage()
              for r in caplog.records) == 1
@@ -303,7 +257,7 @@ _WORKER_SCRIPT = textwrap.dedent('''
       config = config_utils.load_config('configs/synthetic.py:tiny')
       config.unlock()
       config.data.root, config.data.data_dir = sys.argv[1], sys.argv[2]
-      config.data.worker_count = 2
+      config.runtime.worker_count = 2
       config.lock()
       make = lambda: pipeline.make_loader(config, 'train', train=True, batch_size=2, process_index=0,
                                           process_count=1)
@@ -401,9 +355,32 @@ def test_frames_that_do_not_resize_to_the_original_image_hw_are_refused(dirs):
   height, width = config.data.image_size
   with config.unlocked():
     config.model.original.image_hw = (height, width)           # what the tiny rooms' frames resize to
-  pipeline.make_scene_example(record, pipeline.scene_options(config, train=False), np.random.default_rng(0))
+  transforms.make_scene_example(record, transforms.scene_options(config, train=False), np.random.default_rng(0))
   with config.unlocked():
     config.model.original.image_hw = (height - 1, width)
   with pytest.raises(ValueError, match=r'resizes to .* but config.model.original.image_hw is .*set '
                      r'--config.model.original.image_hw=' + f'{height},{width}'):
-    pipeline.make_scene_example(record, pipeline.scene_options(config, train=False), np.random.default_rng(0))
+    transforms.make_scene_example(record, transforms.scene_options(config, train=False), np.random.default_rng(0))
+
+
+def test_leftovers_of_killed_writers_are_removed_on_the_next_use(dirs, caplog):
+  rooms, tfds_dir = dirs
+  config = _config(rooms, tfds_dir)
+  host = socket.gethostname()
+  dead_pid = 2 ** 22 + 12345            # above the default pid_max: no process has it
+  incomplete = rooms / '.incomplete'
+  dead, alive, elsewhere = (incomplete / f'train_0000.{host}.{dead_pid}.0123abcd',
+                            incomplete / f'train_0001.{host}.{os.getpid()}.0123abcd',
+                            incomplete / f'train_0002.other-host.{dead_pid}.0123abcd')
+  for folder in (dead, alive, elsewhere):
+    (folder / 'frames').mkdir(parents=True)
+  dataset = pathlib.Path(builders.dataset_dir(config.data))
+  tfds_leftover = dataset.parent / f'incomplete.ABC123_{dataset.name}'
+  (tfds_leftover / 'synthetic_rooms-train.array_record-00000-of-00001').mkdir(parents=True)
+  caplog.set_level(logging.WARNING)
+  assert builders.ensure_prepared(config.data, progress=False) == str(dataset)
+  assert not dead.exists() and alive.exists() and elsewhere.exists()     # only a writer known to be gone
+  assert not tfds_leftover.exists() and builders.is_prepared(str(dataset))
+  messages = ' '.join(r.getMessage() for r in caplog.records)
+  assert 'half-written scene folder' in messages and f'incomplete.ABC123_{dataset.name}' in messages
+  shutil.rmtree(incomplete)

@@ -3,9 +3,11 @@ on broken copies of it."""
 
 import logging
 import os
+import pathlib
 import shutil
 import sys
 
+import cv2
 import numpy as np
 import pytest
 
@@ -13,6 +15,7 @@ from nerfdet_jax import config_defaults
 from nerfdet_jax import config_utils
 from nerfdet_jax.data import builders
 from nerfdet_jax.data import pipeline
+from nerfdet_jax.data import transforms
 from nerfdet_jax.data import scannet
 
 SCENE = 'scene0000_00'
@@ -62,7 +65,7 @@ def test_boxes_project_onto_their_objects(scannet_mini_root):
   assert {'table', 'cabinet'} <= visible[0]
   assert {'desk', 'garbagebin', 'cabinet'} <= visible[1]
   assert {'sofa', 'table', 'cabinet'} <= visible[2]
-  images = [pipeline.decode_jpeg(jpg).astype(float) for jpg in record.frames]
+  images = [transforms.decode_jpeg(jpg).astype(float) for jpg in record.frames]
 
   def patch(frame, name):
     boxes = [k for k in np.nonzero(inside[frame])[0] if NAMES[record.labels[k]] == name]
@@ -116,6 +119,8 @@ def test_bad_frames_are_skipped_with_a_counting_warning(broken_root, caplog):
   assert record.depth == [b'', b'']
   messages = [r.getMessage() for r in caplog.records]
   assert any('skipped 4 of 6 frames' in m and SCENE in m for m in messages), messages
+  # Each reason names its frames.
+  assert any('empty or truncated jpg: 1 (00011)' in m and 'non-finite pose: 1 (00200)' in m for m in messages)
 
 
 def test_missing_pieces_name_the_layout(broken_root, tmp_path, caplog):
@@ -146,10 +151,80 @@ def test_missing_pieces_name_the_layout(broken_root, tmp_path, caplog):
     scannet.read_scene(broken_root, SCENE, IDS)
 
 
+
+def _rewrite_poses(scene_dir, change):
+  for path in sorted(scene_dir.glob('*.txt')):
+    if path.name != 'intrinsic.txt':
+      np.savetxt(path, change(np.loadtxt(path)))
+
+
+def test_poses_in_millimetres_or_world_to_camera_are_refused(broken_root):
+  scene_dir = broken_root / 'posed_images' / SCENE
+  originals = {p.name: p.read_text() for p in scene_dir.glob('*.txt')}
+
+  def millimetres(pose):
+    pose = pose.copy()
+    pose[:3, 3] *= 1000
+    return pose
+
+  _rewrite_poses(scene_dir, millimetres)
+  with pytest.raises(scannet.SceneDataError, match=rf'Scene {SCENE} .*millimetres.*by 1000'):
+    scannet.read_scene(broken_root, SCENE, IDS)
+  for name, text in originals.items():
+    (scene_dir / name).write_text(text)
+  _rewrite_poses(scene_dir, np.linalg.inv)
+  with pytest.raises(scannet.SceneDataError, match=rf'Scene {SCENE} .*world-to-camera.*np.linalg.inv'):
+    scannet.read_scene(broken_root, SCENE, IDS)
+  for name, text in originals.items():
+    (scene_dir / name).write_text(text)
+  assert len(scannet.read_scene(broken_root, SCENE, IDS).frames) == 3
+
+
+def test_a_frame_of_another_size_is_skipped_by_name(broken_root, caplog):
+  scene_dir = broken_root / 'posed_images' / SCENE
+  image = cv2.imread(str(scene_dir / '00011.jpg'))
+  cv2.imwrite(str(scene_dir / '00011.jpg'), cv2.resize(image, (image.shape[1] // 2, image.shape[0] // 2)))
+  caplog.set_level(logging.WARNING)
+  record = scannet.read_scene(broken_root, SCENE, IDS)
+  assert record.frame_names == ['00000', '00102'] and len(record.cam2world) == 2
+  height, width = image.shape[:2]
+  assert record.skipped == {f"another size than the others' {width}x{height}": 1}
+  messages = ' '.join(r.getMessage() for r in caplog.records)
+  assert f'00011.jpg ({width // 2}x{height // 2})' in messages and 'skipped 1 of 3 frames' in messages
+
+
+def test_box_file_shape_is_checked_exactly(broken_root):
+  bbox_path = broken_root / 'scannet_instance_data' / f'{SCENE}_aligned_bbox.npy'
+  boxes = np.load(bbox_path)
+  assert boxes.shape[1] == 7 and len(boxes) not in (7, 8)
+  np.save(bbox_path, boxes.T)                     # stored transposed: 7 x K
+  with pytest.raises(scannet.SceneDataError, match=r'aligned_bbox.npy must be K x 7 .*stored transposed'):
+    scannet.read_scene(broken_root, SCENE, IDS)
+  with_ids = np.concatenate([boxes, np.arange(len(boxes))[:, None]], axis=1)     # K x 8: an instance id column
+  np.save(bbox_path, with_ids)
+  record = scannet.read_scene(broken_root, SCENE, None)
+  np.testing.assert_array_equal(record.boxes, boxes[:, :6].astype(np.float32))
+  np.testing.assert_array_equal(record.box_nyu40_ids, np.round(boxes[:, 6]))
+  np.save(bbox_path, np.concatenate([with_ids, with_ids[:, :1]], axis=1))      # K x 9
+  with pytest.raises(scannet.SceneDataError, match=r'has shape \(\d+, 9\)'):
+    scannet.read_scene(broken_root, SCENE, IDS)
+
+
+def test_an_eight_bit_depth_png_is_refused_by_name(broken_root):
+  scene_dir = broken_root / 'posed_images' / SCENE
+  cv2.imwrite(str(scene_dir / '00102.png'), np.full((48, 64), 200, np.uint8))
+  with pytest.raises(scannet.SceneDataError, match=r'00102.png is an 8-bit png; depth must be 16-bit'):
+    scannet.read_scene(broken_root, SCENE, IDS)
+  cv2.imwrite(str(scene_dir / '00102.png'), np.full((48, 64), 2000, np.uint16))
+  record = scannet.read_scene(broken_root, SCENE, IDS)
+  assert record.depth[record.frame_names.index('00102')] != b''
+  assert scannet.png_bit_depth(record.depth[record.frame_names.index('00102')]) == 16
+
+
 def _scannet_config(data_dir, **data):
   config = config_utils.load_config('configs/scannet.py')
   config.data.data_dir = str(data_dir)
-  config.data.worker_count = 0
+  config.runtime.worker_count = 0
   for key, value in data.items():
     setattr(config.data, key, value)
   return config
@@ -232,3 +307,25 @@ def test_unprepared_scannet_and_interrupted_preparation(broken_root, tmp_path, m
   monkeypatch.setattr(scannet, 'read_scene', real_read)
   builders.prepare_scannet(str(broken_root), str(tmp_path / 'tfds'))
   assert sorted(builders.load_metadata(target)['scenes']) == ['train', 'validation']
+
+
+def test_preparing_again_reuses_only_an_unchanged_source(broken_root, scannet_mini_root, tmp_path):
+  data_dir = str(tmp_path / 'tfds')
+  target = builders.prepare_scannet(str(broken_root), data_dir)
+  info = tmp_path / 'info.json'
+  info.write_bytes((pathlib.Path(target) / 'dataset_info.json').read_bytes())
+  assert builders.prepare_scannet(str(broken_root), data_dir) == target          # unchanged: reused as it is
+  assert (pathlib.Path(target) / 'dataset_info.json').read_bytes() == info.read_bytes()
+  # Another source into the same data_dir: refused, naming both, and the prepared data stays.
+  with pytest.raises(builders.PreparedDatasetMismatch, match=r'from another source, .*--overwrite'):
+    builders.prepare_scannet(str(scannet_mini_root), data_dir)
+  # The same source after a change (one frame removed): refused, then rebuilt with overwrite.
+  scene_dir = broken_root / 'posed_images' / SCENE
+  (scene_dir / '00102.jpg').unlink()
+  (scene_dir / '00102.txt').unlink()
+  with pytest.raises(builders.PreparedDatasetMismatch, match=r'when it had \d+ files .* it now has'):
+    builders.prepare_scannet(str(broken_root), data_dir)
+  assert builders.load_metadata(target)['scenes']['train'][0]['num_frames'] == 3
+  assert builders.prepare_scannet(str(broken_root), data_dir, overwrite=True) == target
+  assert builders.load_metadata(target)['scenes']['train'][0]['num_frames'] == 2
+  assert sorted(os.listdir(os.path.dirname(target))) == [os.path.basename(target)]     # nothing left aside

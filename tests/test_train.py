@@ -154,8 +154,8 @@ def test_non_finite_step_keeps_the_state(setup):
 
 
 def test_training_stops_on_a_non_finite_loss(tmp_path):
-  config = tiny_config(tmp_path, {'optim.lr': 1e38, 'train.num_steps': 4, 'train.log_every': 1,
-                                   'train.checkpoint_every': 1})
+  config = tiny_config(tmp_path, {'optim.lr': 1e38, 'train.num_steps': 4, 'runtime.log_every': 1,
+                                   'runtime.checkpoint_every': 1})
   with pytest.raises(train_lib.NonFiniteLossError) as error:
     train_lib.train_and_evaluate(config, str(tmp_path / 'run'))
   message = str(error.value)

@@ -212,13 +212,50 @@ def test_shown_predictions_and_old_run_configs():
   assert (filled.nerf.color_mode, filled.nerf.density_activation, filled.model.detector) == ('mlp', 'relu', True)
 
 
+
+def test_old_run_config_layout_is_migrated(tmp_path):
+  """A config.json of an older version (runtime fields under train / data, head.n_classes) reads in today's
+  layout, resumes without a difference, and an n_classes that contradicts the class names is refused."""
+  import json  # pylint: disable=import-outside-toplevel
+  config = config_utils.load_config('configs/synthetic.py:tiny')
+  old = ckpt_lib.config_dict(config)
+  runtime = old.pop('runtime')
+  for name in ('cpu_devices', 'coordinator_address', 'num_processes', 'process_id', 'log_every',
+               'checkpoint_every', 'keep_checkpoints'):
+    old['train'][name] = runtime[name]
+  old['data']['worker_count'], old['data']['worker_buffer_size'] = runtime['worker_count'], 5
+  old['head']['n_classes'] = len(config.data.class_names)
+  (tmp_path / 'config.json').write_text(json.dumps(old))
+  migrated = ckpt_lib.read_config_dict(str(tmp_path))
+  assert migrated['runtime'] == {**runtime, 'worker_buffer_size': 5}
+  assert 'n_classes' not in migrated['head'] and 'cpu_devices' not in migrated['train']
+  assert 'worker_count' not in migrated['data']
+  ckpt_lib.check_resumable(str(tmp_path), config)          # the same run: nothing differs
+  assert ckpt_lib.load_run_config(str(tmp_path)).runtime.worker_buffer_size == 5
+  old['head']['n_classes'] = len(config.data.class_names) + 1
+  (tmp_path / 'config.json').write_text(json.dumps(old))
+  with pytest.raises(ckpt_lib.IncompatibleCheckpointError, match=r'head\.n_classes is \d+ but data\.class_names'):
+    ckpt_lib.read_config_dict(str(tmp_path))
+
+
+def test_resume_check_ignores_the_runtime_section(tmp_path):
+  config = config_utils.load_config('configs/synthetic.py:tiny')
+  ckpt_lib.write_config(str(tmp_path), config)
+  (tmp_path / 'checkpoints' / '1').mkdir(parents=True)                 # the run has checkpointed
+  changed = config_utils.load_config('configs/synthetic.py:tiny', {
+      'runtime.cpu_devices': 1, 'runtime.worker_count': 3, 'runtime.log_every': 7, 'runtime.process_id': 0})
+  ckpt_lib.check_resumable(str(tmp_path), changed)
+  with pytest.raises(ckpt_lib.IncompatibleCheckpointError, match='optim.lr'):
+    ckpt_lib.check_resumable(str(tmp_path), config_utils.load_config('configs/synthetic.py:tiny', {'optim.lr': 0.5}))
+
+
 # ----------------------------------------------------------------------------------------------- the commands
 
 def _config(base, **fields):
   # ScanNet's 18 classes for both workdirs (the synthetic ids map into them), so one model serves both.
   return config_utils.load_config('configs/synthetic.py:tiny', {
       'data.class_names': config_defaults.SCANNET_CLASSES, 'data.nyu40_ids': config_defaults.SCANNET_NYU40_IDS,
-      'head.n_classes': 18, 'data.data_dir': str(base / 'tfds'), 'eval.visualize_score_thr': 0.0,
+      'data.data_dir': str(base / 'tfds'), 'eval.visualize_score_thr': 0.0,
       **{key.replace('__', '.'): value for key, value in fields.items()}})
 
 
@@ -373,7 +410,8 @@ def test_real_scannet_sample_visualize_and_scene(runs, scannet_mini_root, tmp_pa
   for name in ('00000.jpg', '00000.txt', '00011.jpg', '00011.txt', 'intrinsic.txt'):
     shutil.copy(scene_dir / name, few)
   refused = _eval(f'--ckpt={runs["real"]}', f'--scene={few}', check=False)
-  assert refused.returncode != 0 and 'has 2 usable frames, fewer than the 3 views' in refused.stderr
+  assert refused.returncode == 2 and 'has 2 usable frames, fewer than the 3 views' in refused.stderr
+  assert 'Traceback' not in refused.stderr
   assert 'Traceback' not in refused.stderr
 
 

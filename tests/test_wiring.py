@@ -136,7 +136,8 @@ def test_feature_grad_scale_keeps_the_nerf_loss_off_the_2d_network(root, scale):
   ref_value = jax.jit(lambda p: objective.compute_losses(
       ref_model.apply({'params': p, 'batch_stats': variables['batch_stats']}, batch, train=True, rngs={'nerf': key},
                       mutable=['batch_stats'])[0], batch, reference)['photometric'])(variables['params'])
-  np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-6)
+  # Two programs (value_and_grad and the forward alone) fuse differently: float32 rounding apart, the same value.
+  np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-5)
 
 
 def test_total_is_the_weighted_sum_of_its_terms(root):
@@ -215,7 +216,7 @@ def _perfect_outputs(config, origin, boxes, labels, box_mask):
                                         topk=config.head.centerness_topk)
   flat = jnp.concatenate([p.reshape(-1, 3) for p in points])
   positive = assigned['labels'] >= 0
-  n_classes = config.head.n_classes
+  n_classes = len(config.data.class_names)
   cls = jnp.where(positive[:, None] & (jnp.arange(n_classes) == assigned['labels'][:, None]), 12.0, -12.0)
   ctr = jnp.where(positive, 4.0 + 4.0 * assigned['centerness'], -12.0)
   corners = assigned['box_targets']

@@ -50,7 +50,7 @@ def main(argv):
   del argv
   config = _CONFIG.value
   with config.unlocked():
-    config.data.worker_count = 0
+    config.runtime.worker_count = 0
   n, stride = config.nerf, int(config.model.feature_stride)
   mlp = gmlp_lib.from_config(n)
   params = gmlp_lib.init_params(mlp, jax.random.key(_SEED.value), 12, True)

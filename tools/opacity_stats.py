@@ -66,7 +66,7 @@ def main(argv):
     restored = checkpoint.restore_variables(state_dir)
   with config.unlocked():
     config.data.use_depth = True        # the true depth of the rays, to compare with
-    config.data.worker_count = 0
+    config.runtime.worker_count = 0
   builders.ensure_prepared(config.data, progress=False)
   model = train_lib.create_model(config)
   if restored is None:

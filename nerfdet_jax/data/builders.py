@@ -10,21 +10,27 @@ per split, each scene's id, usable frame count and box NYU40 ids, so the pipelin
 check frame counts without reading any frame.
 
 TFDS writes into an `incomplete.*` folder and renames it when every split is written, so an interrupted
-preparation leaves nothing that looks prepared. Reading uses `tfds.builder_from_directory(...).as_data_source`,
-which needs neither TensorFlow nor this module's classes.
+preparation leaves nothing that looks prepared; a preparation holds a lock per dataset name, and under it removes
+the `incomplete.*` folders of killed ones (their writers are gone: nobody else can hold the lock). Reading uses
+`tfds.builder_from_directory(...).as_data_source`, which needs neither TensorFlow nor this module's classes.
 
   python -m nerfdet_jax.data.prepare scannet --src=/data/scannet --data_dir=~/tensorflow_datasets
   python -m nerfdet_jax.data.prepare synthetic --config=configs/synthetic.py
 """
 
+import contextlib
 import fcntl
+import glob
 import logging
 import os
+import shutil
 
 import numpy as np
 import tensorflow_datasets as tfds
 from etils import epath
 
+from nerfdet_jax import errors
+from nerfdet_jax import files
 from nerfdet_jax.data import scannet
 from nerfdet_jax.data import synthetic
 
@@ -76,6 +82,8 @@ class ScannetMultiview(tfds.core.GeneratorBasedBuilder):
       log.warning('%s has no %s: the prepared dataset will have no validation split.',
                   os.path.join(root, 'meta_data'), scannet.SPLIT_FILES['validation'])
     self.info.metadata['source'] = root
+    if type(self) is ScannetMultiview:   # the synthetic rooms are a function of their settings (the config name)
+      self.info.metadata['source_fingerprint'] = scannet.source_fingerprint(root)
     self.info.metadata['scenes'] = {}
     return {split: self._generate_examples(root, split) for split in splits}
 
@@ -121,7 +129,7 @@ def _config_name(data_config) -> str:
     return synthetic_config_name(data_config)
   if data_config.name == 'scannet_multiview':
     return 'default'
-  raise ValueError(f'config.data.name is {data_config.name!r}; known datasets: {", ".join(NAMES)}.')
+  raise errors.ConfigError(f'config.data.name is {data_config.name!r}; known datasets: {", ".join(NAMES)}.')
 
 
 def dataset_dir(data_config) -> str:
@@ -134,24 +142,129 @@ def is_prepared(path: str) -> bool:
   return os.path.exists(os.path.join(path, 'dataset_info.json'))
 
 
+_HELD_LOCKS: set[str] = set()
+
+
+@contextlib.contextmanager
+def _preparation_lock(data_dir: str, name: str):
+  """One preparation at a time per <data_dir>/<name> (an exclusive flock, re-entrant within a process), with the
+  leftovers of killed preparations removed once it is held."""
+  folder = os.path.join(os.path.abspath(os.path.expanduser(str(data_dir))), name)
+  if folder in _HELD_LOCKS:
+    yield
+    return
+  files.ensure_writable_dir(folder, 'The dataset folder', 'choose another --data_dir (config.data.data_dir).')
+  with open(os.path.join(folder, '.prepare.lock'), 'w') as lock:
+    fcntl.flock(lock, fcntl.LOCK_EX)
+    _HELD_LOCKS.add(folder)
+    try:
+      _remove_leftovers(folder)
+      yield
+    finally:
+      _HELD_LOCKS.discard(folder)
+      fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _remove_leftovers_if_idle(data_dir: str, name: str) -> None:
+  """`_remove_leftovers` when no preparation of <data_dir>/<name> runs now (the lock is free); else nothing."""
+  folder = os.path.join(os.path.abspath(os.path.expanduser(str(data_dir))), name)
+  lock_path = os.path.join(folder, '.prepare.lock')
+  if folder in _HELD_LOCKS or not os.path.exists(lock_path):
+    return
+  with open(lock_path, 'a') as lock:
+    try:
+      fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      return
+    try:
+      _remove_leftovers(folder)
+    finally:
+      fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _remove_leftovers(folder: str) -> None:
+  """Under the preparation lock: TFDS `incomplete.*` folders of killed preparations are removed; a dataset set
+  aside by a killed `--overwrite` rebuild is put back when nothing replaced it, else removed."""
+  for config_dir in sorted(glob.glob(os.path.join(folder, '*', ''))):
+    for leftover in sorted(glob.glob(os.path.join(config_dir, 'incomplete.*'))):
+      shutil.rmtree(leftover, ignore_errors=True)
+      log.warning('Removed %s, left by an interrupted preparation.', leftover)
+    for aside in sorted(glob.glob(os.path.join(config_dir, '*.replaced-*'))):
+      original = aside.rsplit('.replaced-', 1)[0]
+      if os.path.exists(original):
+        shutil.rmtree(aside, ignore_errors=True)
+        log.warning('Removed %s, the dataset an interrupted --overwrite had replaced.', aside)
+      else:
+        os.rename(aside, original)
+        log.warning('Put back %s: the --overwrite that replaced it was interrupted.', original)
+
+
 def _prepare(builder_class, config_name: str, source_root: str, data_dir: str) -> str:
   known = {c.name for c in builder_class.BUILDER_CONFIGS}
   config = config_name if config_name in known else tfds.core.BuilderConfig(name=config_name)
-  builder = builder_class(data_dir=os.path.abspath(os.path.expanduser(data_dir)), config=config,
-                          file_format='array_record')
-  builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=source_root))
-  return str(builder.data_dir)
+  with _preparation_lock(data_dir, builder_class.name):
+    builder = builder_class(data_dir=os.path.abspath(os.path.expanduser(data_dir)), config=config,
+                            file_format='array_record')
+    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=source_root))
+    return str(builder.data_dir)
 
 
-def prepare_scannet(src: str, data_dir: str) -> str:
-  """Prepares `scannet_multiview` from a ScanNet posed-images folder; returns the dataset folder."""
-  return _prepare(ScannetMultiview, 'default', scannet.check_root(src), data_dir)
+class PreparedDatasetMismatch(errors.UserError, ValueError):
+  """The data_dir holds a prepared dataset of another source (or of the same source before it changed)."""
+
+
+def prepare_scannet(src: str, data_dir: str, *, overwrite: bool = False) -> str:
+  """Prepares `scannet_multiview` from a ScanNet posed-images folder; returns the dataset folder.
+
+  A dataset already prepared there from the same, unchanged source (`scannet.source_fingerprint`) is reused. One
+  from another source, or from this one before its files changed, is rebuilt with `overwrite` (the new one is
+  written first; the old one is removed only once it is complete) and refused without.
+  """
+  root = scannet.check_root(src)
+  path = os.path.join(os.path.abspath(os.path.expanduser(data_dir)), ScannetMultiview.name, 'default',
+                      DATASET_VERSION)
+  with _preparation_lock(data_dir, ScannetMultiview.name):
+    return _prepare_scannet_locked(root, path, data_dir, overwrite)
+
+
+def _prepare_scannet_locked(root: str, path: str, data_dir: str, overwrite: bool) -> str:
+  if not is_prepared(path):
+    return _prepare(ScannetMultiview, 'default', root, data_dir)
+  metadata = dict(tfds.builder_from_directory(path).info.metadata or {})
+  fingerprint = scannet.source_fingerprint(root)
+  old_source, old_fingerprint = metadata.get('source'), metadata.get('source_fingerprint')
+  if old_source == root and old_fingerprint == fingerprint:
+    log.info('%s is prepared from %s, which has not changed: reusing it.', path, root)
+    return path
+  if old_fingerprint is None:
+    what = f'prepared from {old_source} by a version that recorded no fingerprint of its source'
+  elif old_source != root:
+    what = f'prepared from another source, {old_source}'
+  else:
+    what = (f'prepared from {root} when it had {old_fingerprint["files"]} files of {old_fingerprint["bytes"]} '
+            f'bytes; it now has {fingerprint["files"]} of {fingerprint["bytes"]} (or the same count with other '
+            'sizes or times)')
+  if not overwrite:
+    raise PreparedDatasetMismatch(
+        f'{path} holds a dataset {what}. Pass --overwrite to prepare it again from {root}, or another --data_dir.')
+  aside = f'{path}.replaced-{os.getpid()}'
+  os.rename(path, aside)
+  try:
+    prepared = _prepare(ScannetMultiview, 'default', root, data_dir)
+  except BaseException:
+    shutil.rmtree(path, ignore_errors=True)
+    os.rename(aside, path)
+    raise
+  shutil.rmtree(aside)
+  log.warning('%s: replaced the dataset %s.', path, what)
+  return prepared
 
 
 def prepare_synthetic(data_config, *, progress: bool = True) -> str:
   """Generates the synthetic rooms into config.data.root if needed, then prepares them; returns the folder."""
-  root = synthetic.ensure_dataset(data_config, progress=progress)
-  return _prepare(SyntheticRooms, synthetic_config_name(data_config), root, str(data_config.data_dir))
+  with _preparation_lock(str(data_config.data_dir), data_config.name):
+    root = synthetic.ensure_dataset(data_config, progress=progress)
+    return _prepare(SyntheticRooms, synthetic_config_name(data_config), root, str(data_config.data_dir))
 
 
 def ensure_prepared(data_config, *, progress: bool = True) -> str:
@@ -161,19 +274,16 @@ def ensure_prepared(data_config, *, progress: bool = True) -> str:
   """
   path = dataset_dir(data_config)
   if is_prepared(path):
+    _remove_leftovers_if_idle(str(data_config.data_dir), data_config.name)
+    if data_config.name == 'synthetic_rooms' and str(data_config.root):
+      synthetic.remove_dead_writers_leftovers(os.path.abspath(os.path.expanduser(str(data_config.root))))
     return path
   if data_config.name == 'synthetic_rooms':
     # Several processes of one run may get here at once: the first prepares, the others wait and reuse it.
-    lock_path = os.path.join(os.path.dirname(os.path.dirname(path)), '.prepare.lock')
-    os.makedirs(os.path.dirname(lock_path), exist_ok=True)
-    with open(lock_path, 'w') as lock:
-      fcntl.flock(lock, fcntl.LOCK_EX)
-      try:
-        return path if is_prepared(path) else prepare_synthetic(data_config, progress=progress)
-      finally:
-        fcntl.flock(lock, fcntl.LOCK_UN)
+    with _preparation_lock(str(data_config.data_dir), data_config.name):
+      return path if is_prepared(path) else prepare_synthetic(data_config, progress=progress)
   src = str(data_config.root) or '<folder in the ScanNet posed-images layout>'
-  raise FileNotFoundError(
+  raise errors.MissingInputError(
       f'No prepared {data_config.name} dataset in {path}. Prepare it once with\n'
       f'  python -m nerfdet_jax.data.prepare scannet --src={src} --data_dir={data_config.data_dir}\n'
       f'where the source folder is in {scannet.LAYOUT_HELP}')
@@ -184,6 +294,6 @@ def load_metadata(path: str) -> dict:
   builder = tfds.builder_from_directory(path)
   metadata = dict(builder.info.metadata or {})
   if 'scenes' not in metadata:
-    raise ValueError(f'{path} was not prepared by nerfdet_jax.data.builders (no scene list in its metadata); '
-                     'delete it and prepare it again.')
+    raise errors.InputError(f'{path} was not prepared by nerfdet_jax.data.builders (no scene list in its metadata); '
+                            'delete it and prepare it again.')
   return metadata

@@ -19,6 +19,7 @@ from absl import app
 from absl import flags
 from ml_collections import config_flags
 
+from nerfdet_jax import cli
 from nerfdet_jax import config_utils
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -67,7 +68,7 @@ def draw_views(config, split: str, out_dir: str, num_scenes: int, num_views: int
   """Writes PNGs of the first scenes of a split with their boxes; returns the paths."""
   from nerfdet_jax import visualize  # pylint: disable=import-outside-toplevel
   from nerfdet_jax.data import pipeline  # pylint: disable=import-outside-toplevel
-  config.data.worker_count = 0
+  config.runtime.worker_count = 0
   os.makedirs(out_dir, exist_ok=True)
   loader = pipeline.make_loader(config, split, train=False, batch_size=1, process_index=0, process_count=1)
   written = []
@@ -102,4 +103,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

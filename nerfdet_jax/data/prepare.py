@@ -7,7 +7,10 @@
 `scannet` reads a folder in the ScanNet posed-images layout (README, "Preparing ScanNet") and writes
 <data_dir>/scannet_multiview/default/1.0.0. `synthetic` generates the procedural rooms into config.data.root if
 they are not there, then writes them under config.data.data_dir. Preparing an already prepared dataset does
-nothing; an interrupted run leaves no partial output (TFDS writes to a temporary folder and renames it).
+nothing when its source has not changed (a fingerprint of the source's file names, sizes and times is kept with
+the dataset); a dataset of another source, or of a changed one, is refused unless `--overwrite` rebuilds it. An
+interrupted run leaves no partial output (TFDS writes to a temporary folder and renames it; the leftovers of a
+killed run are removed by the next one).
 """
 
 import os
@@ -16,6 +19,7 @@ from absl import app
 from absl import flags
 from ml_collections import config_flags
 
+from nerfdet_jax import cli
 from nerfdet_jax import config_utils
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -24,6 +28,9 @@ _CONFIG = config_flags.DEFINE_config_file(
 _SRC = flags.DEFINE_string('src', None, 'scannet: the folder in the ScanNet posed-images layout.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'Where the prepared dataset goes (default: config.data.data_dir '
                                 'for synthetic, ~/tensorflow_datasets for scannet).')
+
+_OVERWRITE = flags.DEFINE_bool('overwrite', False, 'scannet: rebuild a dataset that --data_dir already holds from '
+                               'another source, or from this one before its files changed.')
 
 _USAGE = 'usage: python -m nerfdet_jax.data.prepare {scannet --src=DIR [--data_dir=DIR] | synthetic [--config=...]}'
 
@@ -35,7 +42,8 @@ def main(argv):
   if argv[1] == 'scannet':
     if not _SRC.value:
       raise app.UsageError('prepare scannet needs --src=<folder in the ScanNet posed-images layout>.\n' + _USAGE)
-    path = builders.prepare_scannet(_SRC.value, _DATA_DIR.value or '~/tensorflow_datasets')
+    path = builders.prepare_scannet(_SRC.value, _DATA_DIR.value or '~/tensorflow_datasets',
+                                    overwrite=_OVERWRITE.value)
   else:
     config = _CONFIG.value
     if config.data.name != 'synthetic_rooms':
@@ -47,4 +55,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)

@@ -25,16 +25,20 @@ The written layout is docs/conventions.md, "The scene layout on disk" (so `data/
 
 import dataclasses
 import json
+import logging
 import multiprocessing
 import os
 import shutil
+import socket
 import uuid
 from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
 
-from nerfdet_jax import files
+from nerfdet_jax import errors, files, geometry
+
+log = logging.getLogger(__name__)
 
 # Bumped whenever a change to this file changes the rendered data: a cached folder of another version is stale.
 GENERATOR_VERSION = 1
@@ -86,7 +90,7 @@ def generator_settings(data_config) -> dict:
   if not 1 <= settings['min_objects'] <= settings['max_objects'] <= 12:
     problems.append('need 1 <= min_objects <= max_objects <= 12')
   if problems:
-    raise ValueError(f'Bad config.data.synthetic settings {settings}: ' + '; '.join(problems) + '.')
+    raise errors.ConfigError(f'Bad config.data.synthetic settings {settings}: ' + '; '.join(problems) + '.')
   return settings
 
 
@@ -425,20 +429,6 @@ def surface_distance(room: Room, points: np.ndarray) -> tuple[np.ndarray, np.nda
   return distance, inside_room & ~inside_part
 
 
-def _look_at(position: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
-  """cam2world [4, 4] with OpenCV axes looking from position at target, rolled about the view axis."""
-  forward = target - position
-  forward /= np.linalg.norm(forward)
-  right = np.cross(forward, [0.0, 0.0, 1.0])
-  right /= np.linalg.norm(right)
-  down = np.cross(forward, right)
-  cos, sin = np.cos(roll), np.sin(roll)
-  right, down = cos * right + sin * down, -sin * right + cos * down
-  pose = np.eye(4)
-  pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, position
-  return pose
-
-
 def _camera_loop(rng: np.random.Generator, half: np.ndarray, num_frames: int):
   """A hand-held-scan-like trajectory: one loop around the room, looking across it.
 
@@ -526,7 +516,7 @@ def generate_room(settings: Mapping, split: str, index: int) -> Room:
 
   targets = _aim_at_contents(positions, targets, np.stack(boxes))
   rolls = np.deg2rad(np.clip(rng.normal(0, 2.5, size=len(positions)), -6, 6))
-  cam2world = np.stack([_look_at(p, t, r) for p, t, r in zip(positions, targets, rolls)])
+  cam2world = np.stack([geometry.look_at(p, t, r) for p, t, r in zip(positions, targets, rolls)])
   light = np.array([rng.uniform(-0.3, 0.3) * size[0], rng.uniform(-0.3, 0.3) * size[1], size[2] - 0.3])
   return Room(
       scene_id=f'{split}_{index:04d}',
@@ -731,7 +721,8 @@ def write_scene(root: str, room: Room) -> None:
   Writes into a temporary folder and renames it, so an interrupted run leaves no half-written scene: the scene
   folder under posed_images/ appears last, after its box files.
   """
-  tmp = os.path.join(root, '.incomplete', f'{room.scene_id}.{os.getpid()}.{uuid.uuid4().hex[:8]}')
+  writer = f'{socket.gethostname()}.{os.getpid()}.{uuid.uuid4().hex[:8]}'   # `remove_dead_writers_leftovers`
+  tmp = os.path.join(root, '.incomplete', f'{room.scene_id}.{writer}')
   frames_dir = os.path.join(tmp, room.scene_id)
   os.makedirs(frames_dir)
   try:
@@ -795,6 +786,25 @@ def dataset_complete(root: str, settings: Mapping) -> bool:
   return True
 
 
+def remove_dead_writers_leftovers(root: str) -> list[str]:
+  """Removes the .incomplete/<scene>.<host>.<pid>.<hex> folders of writers on this host that are no longer
+  running (a killed generation), with a warning; returns their names. Folders of live processes or of other hosts stay."""
+  folder = os.path.join(root, '.incomplete')
+  if not os.path.isdir(folder):
+    return []
+  host, removed = socket.gethostname(), []
+  for name in sorted(os.listdir(folder)):
+    writer = name.split('.', 1)[1].rsplit('.', 2) if '.' in name else []
+    if len(writer) != 3 or writer[0] != host or not writer[1].isdigit() or files.process_alive(int(writer[1])):
+      continue
+    shutil.rmtree(os.path.join(folder, name), ignore_errors=True)
+    removed.append(name)
+  if removed:
+    log.warning('%s: removed %d half-written scene folder(s) of an interrupted generation (%s).', root,
+                len(removed), ', '.join(removed[:5]) + (' ...' if len(removed) > 5 else ''))
+  return removed
+
+
 def ensure_dataset(data_config, *, num_workers: int | None = None, progress: bool = True) -> str:
   """Generates the synthetic rooms into `config.data.root` unless they are there already; returns the root.
 
@@ -808,7 +818,7 @@ def ensure_dataset(data_config, *, num_workers: int | None = None, progress: boo
     progress: show a tqdm bar.
   """
   if not str(data_config.root):
-    raise ValueError('config.data.root is empty: set it to the folder the synthetic rooms are generated into.')
+    raise errors.ConfigError('config.data.root is empty: set it to the folder the synthetic rooms are generated into.')
   root = os.path.abspath(os.path.expanduser(str(data_config.root)))
   settings = generator_settings(data_config)
   key_path = os.path.join(root, 'generator.json')
@@ -816,12 +826,14 @@ def ensure_dataset(data_config, *, num_workers: int | None = None, progress: boo
     with open(key_path) as f:
       found = json.load(f)
     if found != settings:
-      raise ValueError(
-          f'The synthetic dataset folder {root} was generated with other settings ({_settings_difference(found, settings)}). '
+      raise errors.InputError(
+          f'The synthetic dataset folder {root} was generated with other settings '
+          f'({_settings_difference(found, settings)}). '
           'Delete the folder to regenerate it, or set config.data.root to another folder.')
   elif os.path.isdir(root) and os.listdir(root):
-    raise ValueError(f'{root} exists and is not a synthetic dataset folder (no generator.json): set '
-                     'config.data.root to an empty or new folder.')
+    raise errors.InputError(f'{root} exists and is not a synthetic dataset folder (no generator.json): set '
+                            'config.data.root to an empty or new folder.')
+  remove_dead_writers_leftovers(root)
   if dataset_complete(root, settings):
     return root
   os.makedirs(root, exist_ok=True)

@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
-from nerfdet_jax.models.conv3d import Conv2D
+from nerfdet_jax.models.layers import Conv2D
 
 Array = jnp.ndarray
 

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
+from nerfdet_jax import errors
 from nerfdet_jax.rendering import positional_encoding
 
 Array = jnp.ndarray
@@ -28,7 +29,7 @@ def density_activation(name: str):
     return nn.relu
   if name == 'softplus':
     return nn.softplus
-  raise ValueError(f'config.nerf.density_activation must be one of {DENSITY_ACTIVATIONS}, got {name!r}.')
+  raise errors.ConfigError(f'config.nerf.density_activation must be one of {DENSITY_ACTIVATIONS}, got {name!r}.')
 
 
 class GeometryMLP(nn.Module):
@@ -104,7 +105,7 @@ class GeometryMLP(nn.Module):
       return sigma, nn.sigmoid(jnp.log(mean) - jnp.log1p(-mean) + logits)
     if self.color_mode == 'mean':
       return sigma, mean
-    raise ValueError(f'config.nerf.color_mode must be one of {COLOR_MODES}, got {self.color_mode!r}.')
+    raise errors.ConfigError(f'config.nerf.color_mode must be one of {COLOR_MODES}, got {self.color_mode!r}.')
 
 
 def from_config(nerf: ml_collections.ConfigDict, **kwargs) -> GeometryMLP:

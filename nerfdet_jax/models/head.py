@@ -7,7 +7,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from nerfdet_jax.models.conv3d import conv3d
+from nerfdet_jax.models.layers import conv3d
 
 Array = jax.Array
 

@@ -17,44 +17,10 @@ from collections.abc import Sequence
 import flax.linen as nn
 import jax.numpy as jnp
 
-from nerfdet_jax.models.conv3d import Conv3D, ConvTranspose3D
+from nerfdet_jax import errors
+from nerfdet_jax.models.layers import BatchNorm, Conv3D, ConvTranspose3D
 
 Array = jnp.ndarray
-
-
-class BatchNorm(nn.Module):
-  """PyTorch BatchNorm (1d/2d/3d) over every axis but the last, channels-last.
-
-  train=True normalises with the batch mean and biased variance and, outside init, updates the running statistics
-  as PyTorch does: running = (1 - momentum) running + momentum batch, with the *unbiased* batch variance (flax's
-  nn.BatchNorm uses the biased one). train=False uses the running statistics. Statistics are computed in float32.
-  Variables: params 'scale' [C] (1), 'bias' [C] (0); batch_stats 'mean' [C] (0), 'var' [C] (1).
-  """
-  momentum: float = 0.1                   # PyTorch convention (flax momentum 0.9)
-  epsilon: float = 1e-5
-  dtype: jnp.dtype = jnp.float32          # output dtype
-
-  @nn.compact
-  def __call__(self, x: Array, train: bool) -> Array:
-    channels = x.shape[-1]
-    scale = self.param('scale', nn.initializers.ones, (channels,), jnp.float32)
-    bias = self.param('bias', nn.initializers.zeros, (channels,), jnp.float32)
-    running_mean = self.variable('batch_stats', 'mean', jnp.zeros, (channels,), jnp.float32)
-    running_var = self.variable('batch_stats', 'var', jnp.ones, (channels,), jnp.float32)
-    x32 = x.astype(jnp.float32)
-    if train:
-      axes = tuple(range(x.ndim - 1))
-      count = x.size // channels
-      mean = jnp.mean(x32, axis=axes)
-      var = jnp.mean(jnp.square(x32 - mean), axis=axes)
-      if not self.is_initializing():
-        unbiased = var * (count / max(count - 1, 1))
-        running_mean.value = (1 - self.momentum) * running_mean.value + self.momentum * mean
-        running_var.value = (1 - self.momentum) * running_var.value + self.momentum * unbiased
-    else:
-      mean, var = running_mean.value, running_var.value
-    y = (x32 - mean) * (scale * jnp.reciprocal(jnp.sqrt(var + self.epsilon))) + bias
-    return y.astype(self.dtype)
 
 
 class BasicBlock3dV2(nn.Module):
@@ -145,9 +111,10 @@ class FastIndoorImVoxelNeck(nn.Module):
     levels = len(self.n_blocks)
     factor = 2 ** (levels - 1)
     if any(size % factor for size in x.shape[1:4]):
-      raise ValueError(f'The voxel grid {tuple(x.shape[1:4])} must be divisible by {factor} on every axis for the '
-                       f'{levels}-level 3D neck: set config.model.n_voxels to multiples of {factor} '
-                       '(e.g. (40, 40, 16)).')
+      raise errors.ConfigError(
+          f'The voxel grid {tuple(x.shape[1:4])} must be divisible by {factor} on every axis for the '
+          f'{levels}-level 3D neck: set config.model.n_voxels to multiples of {factor} '
+          '(e.g. (40, 40, 16)).')
     x = x.astype(self.dtype)
     down = []
     for level, count in enumerate(self.n_blocks):

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from nerfdet_jax import errors
 from nerfdet_jax import geometry
 from nerfdet_jax import lifting
 from nerfdet_jax import rendering
@@ -31,7 +32,7 @@ IMAGENET_STD = (58.395, 57.12, 57.375)
 def compute_dtype(config: ml_collections.ConfigDict) -> Any:
   name = config.model.dtype
   if name not in ('float32', 'bfloat16'):
-    raise ValueError(f'config.model.dtype must be "float32" or "bfloat16", got {name!r}.')
+    raise errors.ConfigError(f'config.model.dtype must be "float32" or "bfloat16", got {name!r}.')
   return jnp.bfloat16 if name == 'bfloat16' else jnp.float32
 
 
@@ -50,8 +51,8 @@ def unpadded_hw(config: ml_collections.ConfigDict) -> tuple[int, int]:
   if hw == (0, 0):
     return size
   if not (0 < hw[0] <= size[0] and 0 < hw[1] <= size[1]):
-    raise ValueError(f'config.model.original.image_hw={hw} must fit inside data.image_size={size} (it is the '
-                     'resized frame before padding), or be (0, 0).')
+    raise errors.ConfigError(f'config.model.original.image_hw={hw} must fit inside data.image_size={size} (it is the '
+                             'resized frame before padding), or be (0, 0).')
   return hw
 
 
@@ -216,7 +217,8 @@ class NeRFDet(nn.Module):
       elif m.opacity_mode == 'concat':
         volume = jnp.concatenate([volume, gated, alpha[..., None].astype(volume.dtype)], axis=-1)
       else:
-        raise ValueError(f"config.model.opacity_mode={m.opacity_mode!r}: use 'gate' (the original) or 'concat'.")
+        raise errors.ConfigError(
+            f"config.model.opacity_mode={m.opacity_mode!r}: use 'gate' (the original) or 'concat'.")
     else:
       outputs['alpha'] = jnp.ones_like(count)
     volume = jnp.where(count[..., None] > 0, volume, 0.0)
@@ -226,20 +228,20 @@ class NeRFDet(nn.Module):
       levels = neck3d.FastIndoorImVoxelNeck(out_channels=m.neck_channels, n_blocks=tuple(m.neck_blocks),
                                             conv_impl=m.conv3d_impl, dtype=dtype, name='neck')(
                                                 volume.astype(dtype), train=train)
-      head_out = head_lib.ImVoxelHead(n_classes=cfg.head.n_classes, n_levels=len(levels),
+      head_out = head_lib.ImVoxelHead(n_classes=len(cfg.data.class_names), n_levels=len(levels),
                                       conv_impl=m.conv3d_impl, dtype=dtype, name='head')(levels)
       outputs.update(head_out)
 
     if return_fields:
       if not n.enabled:
-        raise ValueError('return_fields needs the NeRF branch (config.nerf.enabled=True).')
+        raise errors.ConfigError('return_fields needs the NeRF branch (config.nerf.enabled=True).')
       outputs['fields'] = dict(gmlp=gmlp_params, images=rgb01, features=ray_mapped, world2cam=world2cam,
                                intrinsics=intrinsics)
 
     # ---- NeRF branch: rays from the held-out target views, samples lifted from the sources, G-MLP, render.
     if render:
       if not n.enabled:
-        raise ValueError('The NeRF branch is off (config.nerf.enabled=False): nothing to render.')
+        raise errors.ConfigError('The NeRF branch is off (config.nerf.enabled=False): nothing to render.')
       rng = self.make_rng('nerf') if train else None
       outputs['nerf'] = self._render_targets(rng, batch, field_fn, rgb01, ray_mapped, world2cam, intrinsics,
                                              train)

@@ -4,15 +4,21 @@ Images [N, H, W, 3], ImageNet-normalised RGB float -> stage outputs (C2, C3, C4,
 By default every BatchNorm is frozen, as the original's `norm_cfg=BN(requires_grad=False)` + `norm_eval=True`: it
 always normalises with its running statistics, which are never updated, and its scale / bias are not trained
 (`frozen_param_mask`). `norm_eval=False` (for training from scratch, where there are no pretrained statistics)
-uses batch statistics in training instead, updates the running ones and trains scale / bias outside frozen stages. Module names follow torchvision ('conv1', 'bn1', 'layer1_0', ... with 'conv1', 'bn1', ...,
-'downsample_conv', 'downsample_bn'), so pretrained weights map one to one (`torchvision_name_map`).
+uses batch statistics in training instead, updates the running ones (PyTorch's rule: momentum 0.1, unbiased batch
+variance; `models.layers.BatchNorm`) and trains scale / bias outside frozen stages. Module names follow
+torchvision ('conv1', 'bn1', 'layer1_0', ... with 'conv1', 'bn1', ..., 'downsample_conv', 'downsample_bn'), so
+pretrained weights map one to one (`torchvision_name_map`).
 """
+
+from collections.abc import Callable
+import functools
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from nerfdet_jax.models.conv3d import Conv2D
+from nerfdet_jax import errors
+from nerfdet_jax.models.layers import BatchNorm, Conv2D
 
 Array = jnp.ndarray
 
@@ -34,15 +40,16 @@ conv_kernel_init = nn.initializers.variance_scaling(2.0, 'fan_out', 'normal')
 
 def _check_depth(depth: int) -> tuple[str, tuple[int, ...]]:
   if depth not in RESNET_LAYERS:
-    raise ValueError(f'ResNet depth {depth!r} is not supported: set config.model.backbone.depth to one of '
-                     f'{sorted(RESNET_LAYERS)}.')
+    raise errors.ConfigError(f'ResNet depth {depth!r} is not supported: set config.model.backbone.depth to one of '
+                             f'{sorted(RESNET_LAYERS)}.')
   return RESNET_LAYERS[depth]
 
 
 def _check_frozen_stages(frozen_stages: int) -> None:
   if frozen_stages not in range(-1, 5):
-    raise ValueError(f'frozen_stages={frozen_stages!r} must be in -1..4 (-1: nothing, 0: stem, i: stem + layer1..i); '
-                     'set config.model.backbone.frozen_stages.')
+    raise errors.ConfigError(
+        f'frozen_stages={frozen_stages!r} must be in -1..4 (-1: nothing, 0: stem, i: stem + layer1..i); '
+        'set config.model.backbone.frozen_stages.')
 
 
 def stage_channels(depth: int) -> tuple[int, ...]:
@@ -72,11 +79,9 @@ def max_pool_3x3_s2(x: Array) -> Array:
   return out
 
 
-def _bn(name: str, dtype, batch_stats: bool) -> nn.BatchNorm:
+def _bn(name: str, dtype, batch_stats: bool) -> Callable[[Array], Array]:
   # batch_stats False: frozen running statistics, identical in training and evaluation (the original).
-  # PyTorch momentum 0.1 is flax momentum 0.9.
-  return nn.BatchNorm(use_running_average=not batch_stats, momentum=0.9, epsilon=BN_EPS, dtype=dtype,
-                      param_dtype=jnp.float32, name=name)
+  return functools.partial(BatchNorm(epsilon=BN_EPS, dtype=dtype, name=name), train=batch_stats)
 
 
 class BasicBlock(nn.Module):

@@ -1,8 +1,11 @@
-"""3D convolutions over channels-last volumes, with interchangeable implementations.
+"""The layers every network here is built from: 2D and 3D convolutions with interchangeable implementations, the
+3D transposed convolution, and PyTorch-semantics BatchNorm.
+
+The 3D convolutions work on channels-last volumes.
 
 Volumes are [N, X, Y, Z, C]. The kernel parameter is 'kernel' [k, k, k, Cin, Cout] (the layout of flax nn.Conv), so a
 checkpoint does not depend on which implementation computed it. Every implementation computes exactly the same
-function (tests/test_conv3d.py checks values and gradients against a naive loop), they differ only in speed and memory:
+function (tests/test_layers.py checks values and gradients against a naive loop), they differ only in speed and memory:
 
   'xla'     lax.conv_general_dilated in 3D.
   'slices'  a sum over the kernel's k depth (z) slices of 2D convolutions over (x, y), with z folded into the batch:
@@ -22,7 +25,7 @@ function (tests/test_conv3d.py checks values and gradients against a naive loop)
 
 Padding is symmetric zero padding on all three axes (PyTorch's Conv3d `padding=p`); the output size per axis is
 floor((n + 2p - k) / s) + 1. The Winograd implementations compute the same function up to float rounding (the
-transforms are exact in real arithmetic); tests/test_conv3d.py bounds the difference.
+transforms are exact in real arithmetic); tests/test_layers.py bounds the difference.
 """
 
 from collections.abc import Callable
@@ -45,18 +48,12 @@ def auto_conv_impl(backend: str | None = None, kernel_size: int = 3, strides: in
                    dtype: jnp.dtype = jnp.float32, spatial_shape: tuple[int, ...] | None = None) -> str:
   """What impl='auto' runs for one convolution on `backend` (default: jax.default_backend()).
 
-  GPU / TPU: 'xla' (cuDNN / the TPU convolution emitter). CPU, from benchmarks/conv3d.py and profiles of the
-  whole neck (benchmarks/RESULTS.md):
-    stride-1 3x3x3 with >= 128 F(4, 3) output tiles (the 40 x 40 x 16 level of one scene: 400) -> 'winograd4'
-      in float32, 'winograd' in bfloat16 (F(4, 3)'s constants amplify bfloat16 rounding ~8x);
-    stride-1 3x3x3 with >= 256 F(2, 3) tiles (the 20 x 20 x 8 level: 400) -> 'winograd';
-    smaller stride-1 3x3x3 and strided 3x3x3 -> 'im2col' (at 10 x 10 x 4 x 1024 the Winograd kernel transform,
-      alpha^3 Cin Cout values, costs more than the 27x larger direct matmul saves);
+  GPU / TPU: 'xla' (cuDNN / the TPU convolution emitter). CPU (the measurements behind each threshold:
+  benchmarks/HISTORY.md):
+    stride-1 3x3x3 with >= 128 F(4, 3) output tiles -> 'winograd4' in float32, 'winograd' in bfloat16;
+    stride-1 3x3x3 with >= 256 F(2, 3) tiles -> 'winograd';
+    smaller stride-1 3x3x3 and strided 3x3x3 -> 'im2col';
     1x1x1 -> 'taps' (one matmul of the strided input).
-  XLA:CPU's own 3D convolution is ~15x slower than PyTorch's and its gradient slower still; as 2D convolutions
-  over depth slices ('slices', the previous choice) the forward runs near the machine's matmul speed but the
-  gradient costs 5-7x the forward, while the matmul-based forms keep it near 2x (F(4, 3): 1.0 against 5.7
-  CPU-seconds forward + backward at 40 x 40 x 16 x 256 -> 256).
 
   Args:
     backend: 'cpu', 'gpu', 'tpu' (None: the default backend).
@@ -306,9 +303,8 @@ def auto_conv2d_impl(backend: str | None = None, kernel_size: int = 3, strides: 
   """What impl='auto' runs for one 2D convolution (the backbone's and the FPN's).
 
   GPU / TPU: 'xla'. CPU: stride-1 3x3 -> 'winograd4' in float32 when the output has at least 128 4x4 tiles over
-  the batch ('winograd' in bfloat16 or below), everything else 'xla_tapgrad'. XLA:CPU's own kernel gradient measured
-  4-10x its forward (the FPN's 3x3 at 60 x 80 x 256 for 40 views: 22 s against 2.2 s); F(4, 3) took the forward
-  + backward of that convolution from 24 to 4.2 CPU-seconds, and of every stride-1 3x3 of ResNet-50 by 2-5x.
+  the batch ('winograd' in bfloat16 or below), everything else 'xla_tapgrad' (XLA's forward, matmul gradients:
+  XLA:CPU's own kernel gradient is several times its forward; benchmarks/HISTORY.md).
   Arguments as `auto_conv_impl` (spatial_shape: the output (N, H, W)).
   """
   backend = jax.default_backend() if backend is None else backend
@@ -549,3 +545,38 @@ class ConvTranspose3D(nn.Module):
       bias = self.param('bias', _uniform(bound), (self.features,), jnp.float32)
       y = y + bias.astype(self.dtype)
     return y
+
+
+class BatchNorm(nn.Module):
+  """PyTorch BatchNorm (1d/2d/3d) over every axis but the last, channels-last.
+
+  train=True normalises with the batch mean and biased variance and, outside init, updates the running statistics
+  as PyTorch does: running = (1 - momentum) running + momentum batch, with the *unbiased* batch variance (flax's
+  nn.BatchNorm uses the biased one). train=False uses the running statistics. Statistics are computed in float32.
+  Variables: params 'scale' [C] (1), 'bias' [C] (0); batch_stats 'mean' [C] (0), 'var' [C] (1).
+  """
+  momentum: float = 0.1                   # PyTorch convention (flax momentum 0.9)
+  epsilon: float = 1e-5
+  dtype: jnp.dtype = jnp.float32          # output dtype
+
+  @nn.compact
+  def __call__(self, x: Array, train: bool) -> Array:
+    channels = x.shape[-1]
+    scale = self.param('scale', nn.initializers.ones, (channels,), jnp.float32)
+    bias = self.param('bias', nn.initializers.zeros, (channels,), jnp.float32)
+    running_mean = self.variable('batch_stats', 'mean', jnp.zeros, (channels,), jnp.float32)
+    running_var = self.variable('batch_stats', 'var', jnp.ones, (channels,), jnp.float32)
+    x32 = x.astype(jnp.float32)
+    if train:
+      axes = tuple(range(x.ndim - 1))
+      count = x.size // channels
+      mean = jnp.mean(x32, axis=axes)
+      var = jnp.mean(jnp.square(x32 - mean), axis=axes)
+      if not self.is_initializing():
+        unbiased = var * (count / max(count - 1, 1))
+        running_mean.value = (1 - self.momentum) * running_mean.value + self.momentum * mean
+        running_var.value = (1 - self.momentum) * running_var.value + self.momentum * unbiased
+    else:
+      mean, var = running_mean.value, running_var.value
+    y = (x32 - mean) * (scale * jnp.reciprocal(jnp.sqrt(var + self.epsilon))) + bias
+    return y.astype(self.dtype)

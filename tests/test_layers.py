@@ -1,4 +1,5 @@
-"""Every 3D convolution implementation against a naive numpy loop: values and gradients."""
+"""The layers (models/layers.py): every 3D convolution implementation against a naive numpy loop (values and
+gradients), and BatchNorm against the PyTorch formula."""
 
 import functools
 import itertools
@@ -8,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nerfdet_jax.models import conv3d as conv3d_lib
+from nerfdet_jax.models import layers
 
 # (input shape, Cout, kernel, stride, padding): stride 1 / 2, padding 0 / 1, kernel 1 / 3, odd and even sizes.
 CASES = (
@@ -71,7 +72,7 @@ def _random_case(shape, cout, k, seed=0):
 
 @functools.partial(jax.jit, static_argnames=('stride', 'padding', 'impl'))
 def _forward_and_grads(x, kernel, cotangent, stride, padding, impl):
-  out, vjp = jax.vjp(lambda x, w: conv3d_lib.conv3d(x, w, stride, padding, impl), x, kernel)
+  out, vjp = jax.vjp(lambda x, w: layers.conv3d(x, w, stride, padding, impl), x, kernel)
   return (out,) + vjp(cotangent)
 
 
@@ -81,7 +82,7 @@ def test_every_impl_matches_numpy_values_and_grads(shape, cout, k, stride, paddi
   expected = _numpy_conv3d(x, kernel, stride, padding)
   cotangent = np.random.default_rng(1).standard_normal(expected.shape).astype(np.float32)
   expected_gx, expected_gk = _numpy_conv3d_vjp(x, kernel, cotangent, stride, padding)
-  for impl in conv3d_lib.CONV_IMPLS:
+  for impl in layers.CONV_IMPLS:
     out, grad_x, grad_kernel = _forward_and_grads(x, kernel, cotangent, stride=stride, padding=padding, impl=impl)
     assert out.shape == expected.shape, impl
     np.testing.assert_allclose(out, expected, rtol=1e-4, atol=1e-4, err_msg=impl)
@@ -90,16 +91,16 @@ def test_every_impl_matches_numpy_values_and_grads(shape, cout, k, stride, paddi
 
 
 def test_auto_resolves_to_a_known_impl_per_backend():
-  auto = conv3d_lib.auto_conv_impl
+  auto = layers.auto_conv_impl
   assert auto('cpu', 3, 1, jnp.float32, (1, 40, 40, 16)) == 'winograd4'
   assert auto('cpu', 3, 1, jnp.float32, (1, 20, 20, 8)) == 'winograd'
   assert auto('cpu', 3, 1, jnp.bfloat16, (1, 40, 40, 16)) == 'winograd'
   assert auto('cpu', 3, 1, jnp.float32, (1, 10, 10, 4)) == 'im2col'
   assert auto('cpu', 3, 2) == 'im2col' and auto('cpu', 1, 2) == 'taps'
-  assert conv3d_lib.auto_conv_impl('gpu') == conv3d_lib.auto_conv_impl('tpu') == 'xla'
-  assert conv3d_lib.auto_conv_impl() in conv3d_lib.CONV_IMPLS
+  assert layers.auto_conv_impl('gpu') == layers.auto_conv_impl('tpu') == 'xla'
+  assert layers.auto_conv_impl() in layers.CONV_IMPLS
   x, kernel = _random_case((1, 4, 5, 6, 2), 3, 3)
-  np.testing.assert_allclose(conv3d_lib.conv3d(x, kernel, 1, 1, 'auto'), _numpy_conv3d(x, kernel, 1, 1),
+  np.testing.assert_allclose(layers.conv3d(x, kernel, 1, 1, 'auto'), _numpy_conv3d(x, kernel, 1, 1),
                              rtol=1e-4, atol=1e-4)
 
 
@@ -111,24 +112,24 @@ def test_conv_transpose3d_matches_numpy(shape, cout, k, stride):
   impls = ['xla', 'matmul', 'auto'] if k == stride else ['xla', 'auto']
   outs = {}
   for impl in impls:
-    outs[impl] = jax.jit(conv3d_lib.conv_transpose3d, static_argnums=(2, 3))(x, kernel, stride, impl)
+    outs[impl] = jax.jit(layers.conv_transpose3d, static_argnums=(2, 3))(x, kernel, stride, impl)
     np.testing.assert_allclose(outs[impl], expected, rtol=1e-4, atol=1e-4, err_msg=impl)
   if k == stride:
     # Gradients agree between the matmul + reshuffle and XLA's dilated convolution.
     cotangent = np.random.default_rng(3).standard_normal(expected.shape).astype(np.float32)
-    grads = {impl: jax.grad(lambda x, w, impl=impl: jnp.sum(cotangent * conv3d_lib.conv_transpose3d(x, w, stride,
+    grads = {impl: jax.grad(lambda x, w, impl=impl: jnp.sum(cotangent * layers.conv_transpose3d(x, w, stride,
                                                                                                       impl)),
                             argnums=(0, 1))(x, kernel) for impl in ('xla', 'matmul')}
     for a, b in zip(grads['xla'], grads['matmul']):
       np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
   else:
     with pytest.raises(ValueError, match='kernel_size == strides'):
-      conv3d_lib.conv_transpose3d(x, kernel, stride, 'matmul')
+      layers.conv_transpose3d(x, kernel, stride, 'matmul')
 
 
 def test_conv3d_module_params_init_and_bias():
   x = np.random.default_rng(4).standard_normal((1, 6, 6, 4, 64)).astype(np.float32)
-  module = conv3d_lib.Conv3D(32, use_bias=True, impl='slices')
+  module = layers.Conv3D(32, use_bias=True, impl='slices')
   variables = module.init(jax.random.key(0), x)
   kernel, bias = variables['params']['kernel'], variables['params']['bias']
   assert kernel.shape == (3, 3, 3, 64, 32) and bias.shape == (32,) and kernel.dtype == jnp.float32
@@ -142,7 +143,7 @@ def test_conv3d_module_params_init_and_bias():
   np.testing.assert_allclose(out, _numpy_conv3d(x[:, :, :, :, :], kernel, 1, 1) + np.asarray(bias),
                              rtol=1e-4, atol=1e-4)
   # Without bias there is no 'bias' parameter; explicit padding 0 shrinks the volume.
-  no_bias = conv3d_lib.Conv3D(8, kernel_size=3, padding=0)
+  no_bias = layers.Conv3D(8, kernel_size=3, padding=0)
   params = no_bias.init(jax.random.key(1), x)['params']
   assert set(params) == {'kernel'}
   assert no_bias.apply({'params': params}, x).shape == (1, 4, 4, 2, 8)
@@ -150,9 +151,9 @@ def test_conv3d_module_params_init_and_bias():
 
 def test_conv3d_module_bfloat16_compute_float32_params():
   x, _ = _random_case((1, 4, 4, 4, 8), 8, 3, seed=5)
-  module32 = conv3d_lib.Conv3D(8, impl='slices')
+  module32 = layers.Conv3D(8, impl='slices')
   variables = module32.init(jax.random.key(0), x)
-  out16 = conv3d_lib.Conv3D(8, impl='slices', dtype=jnp.bfloat16).apply(variables, x)
+  out16 = layers.Conv3D(8, impl='slices', dtype=jnp.bfloat16).apply(variables, x)
   assert out16.dtype == jnp.bfloat16
   assert variables['params']['kernel'].dtype == jnp.float32
   out32 = module32.apply(variables, x)
@@ -161,7 +162,7 @@ def test_conv3d_module_bfloat16_compute_float32_params():
 
 def test_conv_transpose3d_module_init_and_value():
   x, _ = _random_case((1, 2, 3, 2, 16), 1, 1, seed=6)
-  module = conv3d_lib.ConvTranspose3D(8)
+  module = layers.ConvTranspose3D(8)
   params = module.init(jax.random.key(0), x)['params']
   kernel = params['kernel']
   assert set(params) == {'kernel'} and kernel.shape == (2, 2, 2, 16, 8)
@@ -175,8 +176,22 @@ def test_conv_transpose3d_module_init_and_value():
 def test_user_errors_are_clear():
   x, kernel = _random_case((1, 4, 4, 4, 2), 3, 3)
   with pytest.raises(ValueError, match='conv3d_impl'):
-    conv3d_lib.conv3d(x, kernel, 1, 1, 'fft')
+    layers.conv3d(x, kernel, 1, 1, 'fft')
   with pytest.raises(ValueError, match='Cin'):
-    conv3d_lib.conv3d(x[..., :1], kernel, 1, 1, 'xla')
+    layers.conv3d(x[..., :1], kernel, 1, 1, 'xla')
   with pytest.raises(ValueError, match='smaller than kernel'):
-    conv3d_lib.conv3d(x[:, :2], kernel, 1, 0, 'xla')
+    layers.conv3d(x[:, :2], kernel, 1, 0, 'xla')
+
+
+def test_batch_norm_module_matches_pytorch_formula():
+  x = np.random.default_rng(3).standard_normal((2, 3, 4, 5, 6)).astype(np.float32) * 2 + 1
+  bn = layers.BatchNorm()
+  variables = bn.init(jax.random.key(0), x, train=True)
+  # Init does not touch the running statistics.
+  np.testing.assert_array_equal(variables['batch_stats']['mean'], 0)
+  np.testing.assert_array_equal(variables['batch_stats']['var'], 1)
+  y, updates = bn.apply(variables, x, train=True, mutable=['batch_stats'])
+  flat = x.reshape(-1, 6).astype(np.float64)
+  np.testing.assert_allclose(y.reshape(-1, 6), (flat - flat.mean(0)) / np.sqrt(flat.var(0) + 1e-5), atol=1e-5)
+  np.testing.assert_allclose(updates['batch_stats']['mean'], 0.1 * flat.mean(0), rtol=1e-5)
+  np.testing.assert_allclose(updates['batch_stats']['var'], 0.9 + 0.1 * flat.var(0, ddof=1), rtol=1e-5)
