@@ -9,10 +9,13 @@ Layout of a workdir:
   metrics.jsonl, events.*     logs (train_lib)
 """
 
+import contextlib
 import fcntl
 import json
 import os
 import socket
+import sys
+import tempfile
 import time
 from typing import Any
 
@@ -59,7 +62,8 @@ class WorkdirBusyError(errors.UserError, RuntimeError):
 
 
 def _first_line(error: BaseException) -> str:
-  text = str(error).strip().splitlines()
+  """The error's type and the start of its first line (TensorStore appends a many-line spec: dropped)."""
+  text = str(error).split(' See full TensorStore details')[0].strip().splitlines()
   return f'{type(error).__name__}: {text[0][:200]}' if text else type(error).__name__
 
 
@@ -299,7 +303,12 @@ class RunCheckpoints:
     failures = []
     for step in steps:
       try:
-        return step, self.restore(step, abstract_state, data_iterator)
+        with _library_stderr_held() as held:
+          try:
+            return step, self.restore(step, abstract_state, data_iterator)
+          except Exception:
+            held.discard()      # TensorStore's own tracebacks of the failed read: the warning below says it
+            raise
       except Exception as error:  # pylint: disable=broad-except   # orbax / TensorStore raise many kinds
         reason = _first_line(error)
         failures.append(f'step {step}: {reason}')
@@ -356,18 +365,61 @@ def resolve_checkpoint(ckpt: str) -> tuple[str, str]:
   return workdir, os.path.join(folder, str(steps[-1]), 'state')
 
 
+class _HeldStderr:
+  """What `_library_stderr_held` captured; `discard()` drops it instead of passing it on."""
+
+  def __init__(self):
+    self.keep = True
+
+  def discard(self) -> None:
+    self.keep = False
+
+
+@contextlib.contextmanager
+def _library_stderr_held(drain_s: float = 1.0):
+  """Holds what is written to the process's stderr (file descriptor 2, where TensorStore's and asyncio's threads
+  print) while the block runs, and passes it on afterwards, unless `discard()` was called: then it is dropped,
+  after `drain_s` seconds in which the threads of a failed orbax read print their "Event loop is closed"
+  tracebacks into the hold instead of after the one-line error that follows."""
+  held = _HeldStderr()
+  sys.stderr.flush()
+  saved = os.dup(2)
+  with tempfile.TemporaryFile(mode='w+b') as capture:
+    os.dup2(capture.fileno(), 2)
+    try:
+      yield held
+    finally:
+      if not held.keep:
+        time.sleep(drain_s)
+      sys.stderr.flush()
+      os.dup2(saved, 2)
+      os.close(saved)
+      if held.keep:
+        capture.seek(0)
+        text = capture.read()
+        if text:
+          sys.stderr.write(text.decode(errors='replace'))
+          sys.stderr.flush()
+
+
 def restore_variables(state_dir: str) -> dict:
   """Restores {'params', 'batch_stats', 'step'} from a saved train state onto this process's first device,
-  whatever the device layout it was saved from (a 4-GPU run evaluates on one CPU)."""
+  whatever the device layout it was saved from (a 4-GPU run evaluates on one CPU). A state that cannot be read
+  back is a CorruptCheckpointError naming it and the run's other steps."""
   state_dir = os.path.abspath(os.path.expanduser(state_dir))
   checkpointer = ocp.StandardCheckpointer()
   try:
-    metadata = checkpointer.metadata(state_dir)
-    tree = getattr(metadata, 'item_metadata', metadata)
-    tree = getattr(tree, 'tree', tree)
-    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
-    restored = checkpointer.restore(state_dir, target)
+    with _library_stderr_held() as held:
+      try:
+        metadata = checkpointer.metadata(state_dir)
+        tree = getattr(metadata, 'item_metadata', metadata)
+        tree = getattr(tree, 'tree', tree)
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
+        restored = checkpointer.restore(state_dir, target)
+      except Exception:
+        held.discard()
+        raise
   except Exception as error:  # pylint: disable=broad-except   # orbax / TensorStore raise many kinds
     step_dir = os.path.dirname(state_dir)
     run_dir = os.path.dirname(step_dir)

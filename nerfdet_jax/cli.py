@@ -35,6 +35,11 @@ def run(main: Callable[[list[str]], Any]) -> None:
     except errors.UserError as error:
       sys.stdout.flush()
       sys.stderr.write(f'Error: {error}\n')
+      # Libraries may leave failed coroutines behind (orbax's reads of a corrupt checkpoint): at exit Python and
+      # asyncio would print their tracebacks ("Exception ignored in ...", "Task exception was never retrieved")
+      # after the message. Nothing is left to report.
+      sys.unraisablehook = lambda unraisable: None
+      logging.logging.getLogger('asyncio').disabled = True
       sys.exit(2)
 
   app.run(guarded)

@@ -367,3 +367,31 @@ def test_opacity_mode_builds_the_neck_input(root, mode):
   with pytest.raises(ValueError, match='opacity_mode'):
     bad = _tiny(root, **{'model.opacity_mode': 'sum'})
     train_lib.init_variables(bad, train_lib.create_model(bad))
+
+
+def test_a_nerf_branch_cut_off_from_the_detector_leaves_it_bit_identical(root):
+  """Same seed, same batch: with the opacity unused and the NeRF gradient kept off the 2D network, an AdamW step
+  gives the detector (backbone, FPN, neck, head) exactly the parameters of `:baseline`. So nothing else
+  couples the two (no shared random stream, no gradient clipping across them, no BatchNorm statistics, the same
+  initial values), and a run with the NeRF branch differs from the baseline of its seed only through the opacity
+  and the NeRF gradient into the backbone: a paired comparison. (With the NeRF gradient into the backbone it fails:
+  after three training steps of this config the backbone differs from the baseline's by up to 6e-4, the FPN by
+  6e-3.)"""
+  from nerfdet_jax import sharding  # pylint: disable=import-outside-toplevel
+  mesh = sharding.make_mesh(jax.devices()[:1])
+  configs = {'baseline': _tiny(root, 'baseline'),
+             'cut_off': _tiny(root, **{'model.use_opacity': False, 'nerf.feature_grad_scale': 0.0})}
+  batch = {k: np.asarray(v) for k, v in _batch(configs['baseline']).items()}
+  params = {}
+  for name, config in configs.items():
+    model = train_lib.create_model(config)
+    tx = train_lib.make_optimizer(config, train_lib.init_variables(config, model, abstract=True)['params'], 4)
+    state = train_lib.init_state(config, model, tx, mesh)
+    step = train_lib.make_train_step(config, model, tx, mesh, donate=False)
+    state, metrics = step(state, sharding.device_batch(batch, mesh))
+    params[name] = jax.device_get(state.params)
+    if name != 'baseline':
+      assert float(metrics['photometric']) > 0         # the NeRF branch did train
+  for module in ('backbone', 'fpn', 'neck', 'head'):
+    for a, b in zip(jax.tree.leaves(params['baseline'][module]), jax.tree.leaves(params['cut_off'][module])):
+      np.testing.assert_array_equal(a, b, err_msg=module)
