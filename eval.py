@@ -19,7 +19,6 @@ from absl import app
 from absl import flags
 from absl import logging
 import jax
-from ml_collections import config_flags
 import numpy as np
 
 from nerfdet_jax import capture
@@ -34,7 +33,7 @@ from nerfdet_jax import train_lib
 
 _CKPT = flags.DEFINE_string('ckpt', None, 'A training workdir, its best/ folder, or one checkpoint step folder.',
                             required=True)
-_CONFIG = config_flags.DEFINE_config_file('config', None, 'Config (default: the one saved with the run).',
+_CONFIG = cli.define_config_file('config', None, 'Config (default: the one saved with the run).',
                                           lock_config=True)
 _SPLIT = flags.DEFINE_string('split', None, 'Split to evaluate (default: config.data.val_split).')
 _OUT = flags.DEFINE_string('out', None, 'Output folder (default: <workdir>/eval_<step>).')

@@ -20,7 +20,7 @@ from nerfdet_jax import sharding
 from nerfdet_jax import train_lib
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
-_CONFIG = config_flags.DEFINE_config_file(
+_CONFIG = cli.define_config_file(
     'config', os.path.join(_HERE, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].', lock_config=True)
 _WORKDIR = flags.DEFINE_string('workdir', None, 'Run directory (checkpoints, logs). Default: runs/<config>[_<variants>].')
 

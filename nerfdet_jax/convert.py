@@ -47,7 +47,6 @@ from absl import flags
 import flax.traverse_util
 import jax
 import ml_collections
-from ml_collections import config_flags
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -266,7 +265,7 @@ def convert(src: str, config: ml_collections.ConfigDict, out: str) -> str:
 
 _SRC = flags.DEFINE_string('src', None, "The original's checkpoint (.pth / .pt / .safetensors).")
 _OUT = flags.DEFINE_string('out', None, 'The run folder to write (must not exist).')
-_CONFIG = config_flags.DEFINE_config_file('config', None, 'Config file, path[:variant,...] (e.g. '
+_CONFIG = cli.define_config_file('config', None, 'Config file, path[:variant,...] (e.g. '
                                           'configs/scannet.py, configs/scannet.py:r101).', lock_config=True)
 
 

@@ -252,6 +252,15 @@ def test_a_corrupt_checkpoint_is_named_and_resuming_falls_back(resumed_run, tmp_
 
 
 def test_user_errors_are_one_message_without_a_traceback(data_flags, tmp_path):
+  # A misspelled override, a config file that does not exist, a variant that does not exist, a bad value.
+  for flag, expected in (('--config.optim.learning_rat=1', 'learning_rat'), ('--config=configs/nope.py', 'nope.py'),
+                         ('--config=configs/synthetic.py:tinny', "Unknown variant 'tinny'"),
+                         ('--config.optim.lr=abc', "could not convert string to float: 'abc'")):
+    result = subprocess.run([sys.executable, os.path.join(REPO, 'train.py'), flag, f'--workdir={tmp_path / "w"}'],
+                            cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
+    stderr = _user_error(result)
+    assert expected in stderr and 'Error: ' in stderr, (flag, stderr)
+    assert not (tmp_path / 'w').exists()
   # A grid the 3D neck cannot halve twice: refused before the first step, naming the field.
   stderr = _user_error(_train(tmp_path / 'grid', data_flags, '--config.model.n_voxels=(18,16,8)', check=False))
   assert 'config.model.n_voxels' in stderr

@@ -17,12 +17,11 @@ import cv2
 import numpy as np
 from absl import app
 from absl import flags
-from ml_collections import config_flags
 
 from nerfdet_jax import cli
 from nerfdet_jax import config_utils
 
-_CONFIG = config_flags.DEFINE_config_file(
+_CONFIG = cli.define_config_file(
     'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].',
     lock_config=True)
 _SPLIT = flags.DEFINE_string('split', None, 'Split whose views are drawn (default config.data.val_split, else '

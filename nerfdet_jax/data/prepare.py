@@ -17,12 +17,11 @@ import os
 
 from absl import app
 from absl import flags
-from ml_collections import config_flags
 
 from nerfdet_jax import cli
 from nerfdet_jax import config_utils
 
-_CONFIG = config_flags.DEFINE_config_file(
+_CONFIG = cli.define_config_file(
     'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'),
     'Config file, path[:variant,...] (synthetic: uses config.data).', lock_config=True)
 _SRC = flags.DEFINE_string('src', None, 'scannet: the folder in the ScanNet posed-images layout.')
