@@ -303,13 +303,11 @@ class RunCheckpoints:
     failures = []
     for step in steps:
       try:
-        with _library_stderr_held() as held:
-          try:
-            return step, self.restore(step, abstract_state, data_iterator)
-          except Exception:
-            held.discard()      # TensorStore's own tracebacks of the failed read: the warning below says it
-            raise
+        with _library_stderr_held():
+          return step, self.restore(step, abstract_state, data_iterator)
       except Exception as error:  # pylint: disable=broad-except   # orbax / TensorStore raise many kinds
+        if not _is_unreadable(error):
+          raise          # e.g. a parameter tree of another code version: the files are fine, do not move them
         reason = _first_line(error)
         failures.append(f'step {step}: {reason}')
         logging.warning('Checkpoint %s cannot be restored (%s); trying an older one.', self.path(step), reason)
@@ -365,36 +363,39 @@ def resolve_checkpoint(ckpt: str) -> tuple[str, str]:
   return workdir, os.path.join(folder, str(steps[-1]), 'state')
 
 
-class _HeldStderr:
-  """What `_library_stderr_held` captured; `discard()` drops it instead of passing it on."""
-
-  def __init__(self):
-    self.keep = True
-
-  def discard(self) -> None:
-    self.keep = False
+def _is_unreadable(error: BaseException) -> bool:
+  """Whether a restore failed on the files themselves (missing, truncated, undecodable), not on what they hold."""
+  while error is not None:                 # orbax wraps TensorStore's error: look along the cause chain
+    if isinstance(error, FileNotFoundError) or any(
+        mark in str(error) for mark in ('Error reading', 'error while reading', 'OUT_OF_RANGE', 'DATA_LOSS',
+                                        'NOT_FOUND', 'No such file')):
+      return True
+    error = error.__cause__ or error.__context__
+  return False
 
 
 @contextlib.contextmanager
 def _library_stderr_held(drain_s: float = 1.0):
   """Holds what is written to the process's stderr (file descriptor 2, where TensorStore's and asyncio's threads
-  print) while the block runs, and passes it on afterwards, unless `discard()` was called: then it is dropped,
-  after `drain_s` seconds in which the threads of a failed orbax read print their "Event loop is closed"
-  tracebacks into the hold instead of after the one-line error that follows."""
-  held = _HeldStderr()
+  print) while the block runs and passes it on afterwards; when the block raises, it is dropped instead, after
+  `drain_s` seconds in which the threads of a failed orbax read print their "Event loop is closed" tracebacks into
+  the hold rather than after the one-line error that follows."""
+  keep = True
   sys.stderr.flush()
   saved = os.dup(2)
   with tempfile.TemporaryFile(mode='w+b') as capture:
     os.dup2(capture.fileno(), 2)
     try:
-      yield held
+      yield
+    except BaseException:
+      keep = False
+      time.sleep(drain_s)
+      raise
     finally:
-      if not held.keep:
-        time.sleep(drain_s)
       sys.stderr.flush()
       os.dup2(saved, 2)
       os.close(saved)
-      if held.keep:
+      if keep:
         capture.seek(0)
         text = capture.read()
         if text:
@@ -409,17 +410,13 @@ def restore_variables(state_dir: str) -> dict:
   state_dir = os.path.abspath(os.path.expanduser(state_dir))
   checkpointer = ocp.StandardCheckpointer()
   try:
-    with _library_stderr_held() as held:
-      try:
-        metadata = checkpointer.metadata(state_dir)
-        tree = getattr(metadata, 'item_metadata', metadata)
-        tree = getattr(tree, 'tree', tree)
-        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
-        restored = checkpointer.restore(state_dir, target)
-      except Exception:
-        held.discard()
-        raise
+    with _library_stderr_held():
+      metadata = checkpointer.metadata(state_dir)
+      tree = getattr(metadata, 'item_metadata', metadata)
+      tree = getattr(tree, 'tree', tree)
+      device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+      target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
+      restored = checkpointer.restore(state_dir, target)
   except Exception as error:  # pylint: disable=broad-except   # orbax / TensorStore raise many kinds
     step_dir = os.path.dirname(state_dir)
     run_dir = os.path.dirname(step_dir)
