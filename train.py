@@ -1,47 +1,7 @@
-"""Trains NeRF-Det.
+"""Trains NeRF-Det from a checkout: `python train.py [flags]` is `nerfdet-train [flags]`
+(nerfdet_jax/scripts/train.py, which documents the flags)."""
 
-  python train.py                                                   # the built-in synthetic rooms (runs/synthetic)
-  python train.py --config=configs/scannet.py --workdir=runs/scannet_r50
-  python train.py --config=configs/scannet.py:depth --config.runtime.log_every=10
-
-Re-running the same command resumes from the latest checkpoint in --workdir. Any config field can be overridden
-with --config.<section>.<field>=value; a mistyped field is an error.
-"""
-
-import os
-
-from absl import app
-from absl import flags
-from absl import logging
-from ml_collections import config_flags
-
-from nerfdet_jax import cli
-from nerfdet_jax import sharding
-from nerfdet_jax import train_lib
-
-_HERE = os.path.dirname(os.path.abspath(__file__))
-_CONFIG = cli.define_config_file(
-    'config', os.path.join(_HERE, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].', lock_config=True)
-_WORKDIR = flags.DEFINE_string('workdir', None, 'Run directory (checkpoints, logs). Default: runs/<config>[_<variants>].')
-
-
-def default_workdir(config_spec: str) -> str:
-  path, _, variants = config_spec.partition(':')
-  name = os.path.splitext(os.path.basename(path))[0]
-  if variants:
-    name += '_' + variants.replace(',', '_')
-  return os.path.join('runs', name)
-
-
-def main(argv):
-  cli.quiet_library_logs()
-  if len(argv) > 1:
-    raise app.UsageError(f'Unexpected arguments: {argv[1:]}')
-  workdir = _WORKDIR.value or default_workdir(config_flags.get_config_filename(flags.FLAGS['config']))
-  logging.info('workdir: %s', os.path.abspath(workdir))
-  sharding.start_runtime(_CONFIG.value.runtime)
-  train_lib.train_and_evaluate(_CONFIG.value, workdir)
-
+from nerfdet_jax.scripts import train
 
 if __name__ == '__main__':
-  cli.run(main)
+  train.run()

@@ -18,10 +18,11 @@ from absl import app
 from absl import flags
 from ml_collections import config_flags
 
+from nerfdet_jax import cli  # noqa: E402
 from nerfdet_jax import config_utils
 
-_CONFIG = config_flags.DEFINE_config_file(
-    'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].',
+_CONFIG = cli.define_config_file(
+    'config', 'synthetic', 'A config by name or path[:variant,...].',
     lock_config=True)
 _WORKERS = flags.DEFINE_list('workers', ['0', '2'], 'grain worker counts to time.')
 _BATCHES = flags.DEFINE_integer('batches', 20, 'Timed batches per case (after the first).')

@@ -18,16 +18,15 @@ import time
 from absl import app
 from absl import flags
 import jax
-from ml_collections import config_flags
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import common  # noqa: E402
+from nerfdet_jax import cli  # noqa: E402
 from nerfdet_jax import compile_log  # noqa: E402
-from nerfdet_jax import config_utils  # noqa: E402
 
-_CONFIG = config_flags.DEFINE_config_file(
-    'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].',
+_CONFIG = cli.define_config_file(
+    'config', 'synthetic', 'A config by name or path[:variant,...].',
     lock_config=False)
 _SCENES = flags.DEFINE_integer('scenes', 4, 'Evaluation scenes per call (config.train.eval_max_scenes in training).')
 _CALLS = flags.DEFINE_integer('calls', 2, 'Evaluations per way.')

@@ -11,6 +11,7 @@ Layout of a workdir:
 
 import contextlib
 import fcntl
+import hashlib
 import json
 import os
 import socket
@@ -146,6 +147,14 @@ def config_dict(config: ml_collections.ConfigDict) -> dict:
   return _plain(config.to_dict())
 
 
+def config_hash(config: ml_collections.ConfigDict | dict) -> str:
+  """SHA-256 (hex) of the config without its `runtime` section (devices, processes, logging cadence: nothing
+  that changes a result), over the JSON with sorted keys: equal for equal settings in any order."""
+  plain = config_dict(config) if isinstance(config, ml_collections.ConfigDict) else _plain(config)
+  plain = {k: v for k, v in plain.items() if k != 'runtime'}
+  return hashlib.sha256(json.dumps(plain, sort_keys=True).encode()).hexdigest()
+
+
 def diff_configs(saved: dict, current: dict, ignore: tuple[str, ...] = RESUMABLE_PREFIXES,
                  only: tuple[str, ...] | None = None) -> list[tuple[str, Any, Any]]:
   """Differences [(field, saved, current)] between two config dicts: fields that start with `only` (all when None),
@@ -209,9 +218,24 @@ def load_run_config(workdir: str) -> ml_collections.ConfigDict:
     raise errors.MissingInputError(
         f'{os.path.join(workdir, CONFIG_FILE)} not found: is {workdir!r} a training workdir? '
         'Pass --config to evaluate a checkpoint without its config.')
+  return config_from_dict(saved)
+
+
+def config_from_dict(saved: dict) -> ml_collections.ConfigDict:
+  """A saved config dict (JSON: lists for tuples) as a locked ConfigDict."""
   config = ml_collections.ConfigDict(_tuples(saved))
   config.lock()
   return config
+
+
+def check_same_model(saved: dict | None, config: ml_collections.ConfigDict, where: str) -> None:
+  """Refuses a `config` whose model fields (MODEL_PREFIXES, the pretrained path aside) differ from the `saved`
+  config dict of the weights in `where` (nothing to check when None), listing the differences."""
+  if saved is None:
+    return
+  diff = diff_configs(saved, config_dict(config), only=MODEL_PREFIXES, ignore=('model.backbone.pretrained',))
+  if diff:
+    raise IncompatibleCheckpointError(f'The config does not match the model of {where!r}:\n{format_diff(diff)}')
 
 
 # Sections whose fields a run saved before they existed gets from `base_config` (the original's values, which is

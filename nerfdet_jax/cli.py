@@ -8,6 +8,7 @@ from absl import app
 from absl import flags
 from absl import logging
 
+from nerfdet_jax import config_utils
 from nerfdet_jax import errors
 
 
@@ -44,6 +45,17 @@ def define_config_file(name: str, default: str | None, help_string: str, **kwarg
   `--config.optim.learning_rat=1`) reported as one message and exit status 2: ml_collections applies the overrides
   to the default config when the flag is defined, before `run` could catch anything."""
   from ml_collections import config_flags  # pylint: disable=import-outside-toplevel
+  # A packaged config by name (--config=scannet:depth) becomes its file path before absl reads the flag.
+  try:
+    for i, arg in enumerate(sys.argv[1:], start=1):
+      if arg.startswith(f'--{name}='):
+        sys.argv[i] = f'--{name}=' + config_utils.resolve_config_spec(arg.partition('=')[2])
+      elif arg == f'--{name}' and i + 1 < len(sys.argv):
+        sys.argv[i + 1] = config_utils.resolve_config_spec(sys.argv[i + 1])
+    default = None if default is None else config_utils.resolve_config_spec(default)
+  except errors.UserError as error:
+    sys.stderr.write(f'Error: {error}\n')
+    sys.exit(2)
   try:
     return config_flags.DEFINE_config_file(name, default, help_string, **kwargs)
   except (AttributeError, KeyError, TypeError, ValueError) as error:

@@ -78,6 +78,9 @@ def base_config() -> ml_collections.ConfigDict:
   m.opacity_mode = 'gate'               # how the opacity reaches the detector: 'gate' (the original: the neck reads
                                         # alpha * V) or 'concat' (it reads [V, alpha * V, alpha], 2C + 1 channels:
                                         # the ungated features stay, the gated ones and the opacity are added)
+  m.opacity_floor = 0.0                 # the gate is f + (1 - f) alpha instead of alpha (original: 0): a floor f
+                                        # keeps a share of the features of voxels the opacity calls empty
+                                        # (object interiors, which the NeRF branch never sees)
   m.detector = True                     # False (variant nerf_only): no 3D neck, head or detection loss; the G-MLP
                                         # and the 2D network learn from the rendering loss alone
   # The original's computation where this project computes otherwise and its released weights notice

@@ -13,7 +13,9 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import PartitionSpec as P
 
+import nerfdet_jax
 from nerfdet_jax import boxes as boxes_lib
+from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import errors
 from nerfdet_jax import files
 from nerfdet_jax import metrics
@@ -22,6 +24,30 @@ from nerfdet_jax import objective
 from nerfdet_jax import pictures as pics
 from nerfdet_jax import sharding
 from nerfdet_jax.data import pipeline
+
+
+EVAL_DIR = 'eval'
+HISTOGRAM_BINS = 20           # bins over [0, 1] of the opacity and score histograms logged at evaluations
+
+
+def eval_dir(workdir: str, step: int, split: str | None = None, val_split: str | None = None) -> str:
+  """Where an evaluation of checkpoint `step` of a run goes, whoever runs it (training or eval.py):
+  <workdir>/eval/<step>/ for the validation split, <workdir>/eval/<step>_<split>/ for another one."""
+  name = str(int(step)) if split is None or split == val_split else f'{int(step)}_{split}'
+  return os.path.join(workdir, EVAL_DIR, name)
+
+
+def provenance(config: ml_collections.ConfigDict, *, split: str, step: int | None, checkpoint: str | None,
+               max_scenes: int, num_scenes: int) -> dict[str, Any]:
+  """What produced an evaluation, as results.json records it: the checkpoint folder and step, the split, how many
+  scenes (and the cap), the views of each scene's draw, the draw's seed, the config's hash (`checkpoint.config_hash`)
+  and the project's version."""
+  d = config.data
+  return {'checkpoint': None if checkpoint is None else os.path.abspath(checkpoint),
+          'step': None if step is None else int(step), 'split': split, 'num_scenes': int(num_scenes),
+          'max_scenes': int(max_scenes), 'source_views': int(d.eval_n_images - d.eval_target_views),
+          'target_views': int(d.eval_target_views), 'eval_seed': int(d.eval_seed),
+          'config_sha256': ckpt_lib.config_hash(config), 'version': nerfdet_jax.__version__}
 
 
 def detect_scene(outputs: dict, origin: jax.Array, config: ml_collections.ConfigDict) -> dict:
@@ -43,7 +69,13 @@ def make_predict_fn(config: ml_collections.ConfigDict, model, mesh):
   def per_device(variables, batch):
     outputs = model.apply(variables, batch, train=False, render=False)
     heads = {k: outputs[k] for k in ('cls', 'ctr', 'reg', 'count')}
-    return jax.vmap(lambda scene_out, origin: detect_scene(scene_out, origin, config))(heads, batch['origin'])
+    dets = jax.vmap(lambda scene_out, origin: detect_scene(scene_out, origin, config))(heads, batch['origin'])
+    # Per scene, the voxel opacity of the observed voxels in HISTOGRAM_BINS bins over [0, 1] (for the logs).
+    observed = outputs['count'] > 0
+    bins = jnp.clip((outputs['alpha'] * HISTOGRAM_BINS).astype(jnp.int32), 0, HISTOGRAM_BINS - 1)
+    dets['alpha_counts'] = jax.vmap(lambda b, o: jnp.zeros((HISTOGRAM_BINS,), jnp.int32).at[b.reshape(-1)].add(
+        o.reshape(-1).astype(jnp.int32)))(bins, observed)
+    return dets
 
   mapped = jax.shard_map(per_device, mesh=mesh, in_specs=(P(), P(axis)), out_specs=P(axis), check_vma=False)
   return jax.jit(mapped)
@@ -94,16 +126,18 @@ class Evaluator:
 
   def __call__(self, variables: dict, *, split: str | None = None, max_scenes: int = -1, out_dir: str | None = None,
                nvs: bool = False, logger=None, step: int | None = None, visualize: int = 0,
-               log_table: bool = True) -> tuple[dict[str, Any], list[dict]]:
+               log_table: bool = True, checkpoint: str | None = None) -> tuple[dict[str, Any], list[dict]]:
     """Detection mAP (and NVS metrics when `nvs`) over the evaluation split.
 
     Returns (results, predictions): results holds the indoor_map keys (`mAP_0.25`, `<class>_AP_0.25`, ...);
     predictions is one dict per scene (scene_id, boxes [K, 6], scores [K], labels [K]) with only valid
-    detections. When out_dir is given (process 0), writes results.json and predictions.json there, the pictures of
+    detections. With a `logger` and a `step`, the histograms of the observed voxels' opacity ('val/opacity') and of
+    the detections' scores ('val/scores') are logged. When out_dir is given (process 0), writes results.json and predictions.json there, the pictures of
     the first `visualize` scenes of process 0 into out_dir/visualize (`scene_pictures`) and, with `nvs`, the
     rendered views into out_dir/nvs. With a `logger` (train_lib.MetricLogger) and a `step`, the box overlay of the
     first scene is logged as the image 'val/boxes' at that step. A NeRF-only model is evaluated by its novel views.
-    The per-class AP table is logged unless `log_table` is False (eval.py prints it instead).
+    The per-class AP table is logged unless `log_table` is False (eval.py prints it instead). results.json also
+    holds `provenance` (checkpoint folder and step, split, views, seed, config hash, version: `provenance`).
     """
     config, detector = self.config, self.detector
     split = split or config.data.val_split
@@ -115,6 +149,7 @@ class Evaluator:
     loader = pipeline.make_loader(config, split, train=False)
     class_names = tuple(config.data.class_names)
     predictions, ground_truths, nvs_records = [], [], []
+    alpha_counts = np.zeros((HISTOGRAM_BINS,), np.int64)
     num_evaluated = 0
     pictured, overlay_logged = 0, logger is None or step is None or not detector
     for host_batch in loader:
@@ -154,6 +189,8 @@ class Evaluator:
                             'labels': np.asarray(dets['labels'][s])[keep]})
         mask = np.asarray(gt_mask[s], bool)
         ground_truths.append({'boxes': np.asarray(gt_boxes[s])[mask], 'labels': np.asarray(gt_labels[s])[mask]})
+        if len(predictions) <= max_scenes or max_scenes <= 0:
+          alpha_counts = alpha_counts + np.asarray(dets['alpha_counts'][s], np.int64)
       if nvs:
         nvs_records.extend(novel_views.render_novel_views(config, self.model, variables, host_batch, out_dir,
                                                           render=render))
@@ -161,6 +198,12 @@ class Evaluator:
         predictions, ground_truths = predictions[:max_scenes], ground_truths[:max_scenes]
         num_evaluated = max_scenes
         break
+    if detector and logger is not None and step is not None:
+      edges = np.linspace(0.0, 1.0, HISTOGRAM_BINS + 1)
+      if config.model.use_opacity:
+        logger.histogram('val/opacity', alpha_counts, edges, step)
+      scores = np.concatenate([p['scores'] for p in predictions]) if predictions else np.zeros((0,))
+      logger.histogram('val/scores', np.histogram(scores, edges)[0], edges, step)
     results: dict[str, Any] = {}
     if detector:
       results = metrics.indoor_map(predictions, ground_truths, iou_thresholds=tuple(config.eval.iou_thresholds),
@@ -177,7 +220,9 @@ class Evaluator:
     if step is not None:
       results['step'] = int(step)
     if out_dir and jax.process_index() == 0:
-      write_results(out_dir, results, predictions, class_names)
+      record = provenance(config, split=split, step=step, checkpoint=checkpoint, max_scenes=max_scenes,
+                          num_scenes=num_evaluated)
+      write_results(out_dir, dict(results, provenance=record), predictions, class_names)
     if detector and log_table:
       logging.info('\n%s', metrics.format_ap_table(results, class_names, tuple(config.eval.iou_thresholds)))
     return results, predictions

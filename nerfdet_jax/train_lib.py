@@ -6,6 +6,7 @@
 import json
 import math
 import os
+import secrets
 import time
 from typing import Any
 
@@ -232,28 +233,66 @@ def make_train_step(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, t
 # ----------------------------------------------------------------------------------------------- logging
 
 class MetricLogger:
-  """JSONL + TensorBoard (no TensorFlow) on process 0; nothing elsewhere."""
+  """JSONL (`metrics.jsonl`) + TensorBoard event files (tensorboardX: no TensorFlow) on process 0; nothing
+  elsewhere. Scalars go to both; images, histograms and text to TensorBoard alone."""
 
   def __init__(self, workdir: str):
     self.active = jax.process_index() == 0
     if not self.active:
       return
-    from nerfdet_jax import tensorboard  # pylint: disable=g-import-not-at-top
+    import tensorboardX  # pylint: disable=g-import-not-at-top
     self.jsonl = open(os.path.join(workdir, 'metrics.jsonl'), 'a')
-    self.tb = tensorboard.SummaryWriter(workdir)
+    # tensorboardX names files by the second and the host: the pid and a random token keep two writers opened in
+    # the same second (a quick restart) apart.
+    self.tb = tensorboardX.SummaryWriter(workdir, flush_secs=30,
+                                         filename_suffix=f'.{os.getpid()}.{secrets.token_hex(3)}')
 
   def write(self, step: int, metrics: dict[str, float], prefix: str = 'train') -> None:
     if not self.active:
       return
+    # numpy scalars and 0-d arrays as Python numbers (JSON has no float32).
+    metrics = {k: (v.item() if isinstance(v, (np.generic, np.ndarray)) and np.ndim(v) == 0 else v)
+               for k, v in metrics.items()}
     record = {'step': step, **{f'{prefix}/{k}': v for k, v in metrics.items()}}
     self.jsonl.write(json.dumps(record) + '\n')
     self.jsonl.flush()
-    self.tb.scalars({f'{prefix}/{k}': v for k, v in metrics.items() if np.isscalar(v)}, step)
+    for k, v in metrics.items():
+      if isinstance(v, (int, float)) and not isinstance(v, bool):
+        self.tb.add_scalar(f'{prefix}/{k}', float(v), int(step))
     self.tb.flush()
 
   def image(self, tag: str, image: np.ndarray, step: int) -> None:
+    """One RGB uint8 image [H, W, 3]."""
     if self.active:
-      self.tb.image(tag, image, step)
+      image = np.asarray(image)
+      if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f'MetricLogger.image({tag!r}): expected RGB uint8 [H, W, 3], got {image.dtype} '
+                         f'{image.shape}.')
+      self.tb.add_image(tag, image, int(step), dataformats='HWC')
+      self.tb.flush()
+
+  def histogram(self, tag: str, counts, edges, step: int) -> None:
+    """A histogram from bin counts [B] over `edges` [B + 1] (the bins' centres stand for their values in the
+    sums TensorBoard shows)."""
+    if not self.active:
+      return
+    counts, edges = np.asarray(counts, np.float64), np.asarray(edges, np.float64)
+    if counts.shape != (len(edges) - 1,):
+      raise ValueError(f'MetricLogger.histogram({tag!r}): {counts.shape} counts for {len(edges)} edges.')
+    if counts.sum() <= 0:
+      return
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    filled = np.flatnonzero(counts)
+    self.tb.add_histogram_raw(tag, min=float(edges[filled[0]]), max=float(edges[filled[-1] + 1]),
+                              num=int(counts.sum()), sum=float(np.sum(counts * centres)),
+                              sum_squares=float(np.sum(counts * centres ** 2)),
+                              bucket_limits=edges[1:].tolist(), bucket_counts=counts.tolist(),
+                              global_step=int(step))
+    self.tb.flush()
+
+  def text(self, tag: str, text: str, step: int) -> None:
+    if self.active:
+      self.tb.add_text(tag, text, int(step))
       self.tb.flush()
 
   def close(self) -> None:
@@ -312,6 +351,9 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict
   step = int(jax.device_get(state.step))
 
   logger = MetricLogger(workdir)
+  # The config beside the curves (TensorBoard's text tab), at the step the run (re)starts from.
+  logger.text('config', '    ' + json.dumps(ckpt_lib.config_dict(config), indent=2, sort_keys=True).replace(
+      '\n', '\n    '), step)
   progress = tqdm.tqdm(total=total_steps, initial=step, desc='train', dynamic_ncols=True,
                        disable=jax.process_index() != 0)
   pending: list[tuple[int, dict]] = []
@@ -359,10 +401,12 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict
 
 def _evaluate_and_keep_best(config, evaluator, state, workdir, step, checkpoints, logger) -> dict:
   variables = {'params': state.params, 'batch_stats': state.batch_stats}
-  out_dir = os.path.join(workdir, 'eval', f'step_{step}')
+  out_dir = eval_lib.eval_dir(workdir, step)
   started = time.time()
   results, _ = evaluator(variables, max_scenes=config.train.eval_max_scenes, out_dir=out_dir, logger=logger,
-                         step=step, nvs=bool(config.eval.nvs and config.nerf.enabled))
+                         step=step, nvs=bool(config.eval.nvs and config.nerf.enabled),
+                         # the parameters evaluated are those of this step's checkpoint when one was written
+                         checkpoint=checkpoints.path(step) if os.path.isdir(checkpoints.path(step)) else None)
   logging.info('Evaluation at step %d took %.1f s', step, time.time() - started)
   scalar = {k: v for k, v in results.items() if isinstance(v, float) and k.startswith(('mAP', 'mAR', 'nvs_'))}
   logger.write(step, scalar, prefix='val')

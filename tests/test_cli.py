@@ -83,7 +83,7 @@ def test_train_resume_refuse_and_evaluate(resumed_run, data_flags, tmp_path):
   saved = json.loads((workdir / 'config.json').read_text())
   assert saved['data']['name'] == 'synthetic_rooms' and saved['train']['num_steps'] == 6
   assert any(name.startswith('events.out.tfevents.') for name in os.listdir(workdir))
-  assert (workdir / 'best').is_dir() and (workdir / 'eval' / 'step_3' / 'results.json').exists()
+  assert (workdir / 'best').is_dir() and (workdir / 'eval' / '3' / 'results.json').exists()
 
   # The same command with more steps resumed from step 3 and went on to 6, logging every second step.
   assert 'Resumed from' in second.stderr and str(workdir / 'checkpoints' / '3') in second.stderr
@@ -107,11 +107,17 @@ def test_train_resume_refuse_and_evaluate(resumed_run, data_flags, tmp_path):
                           env=_env(), capture_output=True, text=True, timeout=600)
   assert result.returncode == 0, result.stderr[-4000:]
   assert 'Overall' in result.stdout and 'AP_0.25' in result.stdout
-  out = workdir / 'eval_6'
+  out = workdir / 'eval' / '6'           # the folder training's own evaluation of step 6 wrote
   results = json.loads((out / 'results.json').read_text())
   for key in ('mAP_0.25', 'mAP_0.50', 'mAR_0.25', 'mAR_0.50', 'table_AP_0.25', 'chair_rec_0.50'):
     assert key in results, key
   assert results['num_scenes'] == 2 and results['step'] == 6
+  config = json.loads((workdir / 'config.json').read_text())
+  record = results['provenance']
+  assert record['checkpoint'] == str(workdir / 'checkpoints' / '6') and record['step'] == 6
+  assert (record['split'], record['num_scenes'], record['max_scenes']) == ('validation', 2, -1)
+  assert record['source_views'] == config['data']['eval_n_images'] - config['data']['eval_target_views']
+  assert record['eval_seed'] == config['data']['eval_seed'] and len(record['config_sha256']) == 64
   predictions = json.loads((out / 'predictions.json').read_text())
   assert [p['scene_id'] for p in predictions] == ['val_0000', 'val_0001']
   for p in predictions:

@@ -177,3 +177,25 @@ def test_best_checkpoint_keeps_the_highest_map(tmp_path):
   reopened = ckpt_lib.RunCheckpoints(str(tmp_path), keep=2)
   assert reopened.best_metric() == 0.5
   reopened.close()
+
+
+def test_evaluation_folders_and_the_config_hash(tmp_path):
+  """One layout for evaluations (training's and eval.py's), and a config hash that follows the settings that
+  change results: the same for the same settings in another key order or another runtime section, another for a
+  changed model field."""
+  from nerfdet_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax import eval_lib  # pylint: disable=import-outside-toplevel
+  assert eval_lib.eval_dir('/r', 576) == '/r/eval/576'
+  assert eval_lib.eval_dir('/r', 576, 'validation', 'validation') == '/r/eval/576'
+  assert eval_lib.eval_dir('/r', 576, 'train', 'validation') == '/r/eval/576_train'
+  config = tiny_config(tmp_path)
+  plain = ckpt_lib.config_dict(config)
+  reordered = dict(reversed(list(plain.items())))
+  assert ckpt_lib.config_hash(config) == ckpt_lib.config_hash(reordered)
+  assert ckpt_lib.config_hash(tiny_config(tmp_path, {'runtime.log_every': 7})) == ckpt_lib.config_hash(config)
+  assert ckpt_lib.config_hash(tiny_config(tmp_path, {'model.neck_channels': 8})) != ckpt_lib.config_hash(config)
+  record = eval_lib.provenance(config, split='validation', step=3, checkpoint=str(tmp_path / 'checkpoints' / '3'),
+                               max_scenes=-1, num_scenes=2)
+  assert record['source_views'] == config.data.eval_n_images - config.data.eval_target_views == 4
+  assert record['checkpoint'] == str(tmp_path / 'checkpoints' / '3') and record['config_sha256'] == (
+      ckpt_lib.config_hash(config))

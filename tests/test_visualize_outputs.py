@@ -420,11 +420,21 @@ def test_training_evaluation_logs_the_box_overlay(runs, tmp_path):
   mesh = sharding.make_mesh()
   variables = jax.device_put(runs['variables'], sharding.replicated(mesh))
   logger = train_lib.MetricLogger(str(tmp_path))
-  eval_lib.evaluate(config, model, variables, mesh, max_scenes=1, logger=logger, step=7)
+  _, predictions = eval_lib.evaluate(config, model, variables, mesh, max_scenes=1, logger=logger, step=7)
   logger.close()
   [events] = [f for f in os.listdir(tmp_path) if f.startswith('events.out.tfevents')]
-  acc = event_accumulator.EventAccumulator(str(tmp_path / events), size_guidance={'images': 0})
+  acc = event_accumulator.EventAccumulator(str(tmp_path / events), size_guidance={'images': 0, 'histograms': 0})
   acc.Reload()
+  # The histograms of the evaluation: the observed voxels' opacity and the detections' scores, at the step.
+  [opacity] = acc.Histograms('val/opacity')
+  first = next(iter(pipeline.make_loader(config, 'validation', train=False)))
+  count = runs['model'].apply(runs['variables'], {k: v[:1] for k, v in first.items() if k != 'scene_id'},
+                              train=False, render=False)['count']
+  observed = int(np.sum(np.asarray(count) > 0))
+  assert opacity.step == 7 and opacity.histogram_value.num == observed > 0
+  assert 0.0 <= opacity.histogram_value.min < opacity.histogram_value.max <= 1.0
+  [scores] = acc.Histograms('val/scores')
+  assert scores.step == 7 and scores.histogram_value.num == len(predictions[0]['scores']) > 0
   [image] = acc.Images('val/boxes')
   assert image.step == 7 and (image.height, image.width) == (240, 3 * 320 + 2 * 4)
   decoded = cv2.imdecode(np.frombuffer(image.encoded_image_string, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]

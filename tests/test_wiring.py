@@ -339,11 +339,13 @@ def _neck_input(model, variables, batch):
   raise AssertionError(f'the neck was never called (outputs: {sorted(outputs)})')
 
 
-@pytest.mark.parametrize('mode', ['gate', 'concat'])
-def test_opacity_mode_builds_the_neck_input(root, mode):
-  """'gate' (the original): the neck reads alpha * V; 'concat': [V, alpha * V, alpha]; V is the lifted volume of
+@pytest.mark.parametrize('mode,floor', [('gate', 0.0), ('concat', 0.0), ('gate', 0.5), ('gate', 1.0),
+                                        ('concat', 0.25)])
+def test_opacity_mode_builds_the_neck_input(root, mode, floor):
+  """'gate' (the original): the neck reads g * V; 'concat': [V, g * V, alpha], with the gate g = f + (1 - f) alpha
+  (f = model.opacity_floor; the original's f = 0 gives alpha * V, f = 1 the ungated V); V is the lifted volume of
   the model without opacity (same backbone parameters), and unobserved voxels are zero in every channel."""
-  config = _tiny(root, **{'model.opacity_mode': mode})
+  config = _tiny(root, **{'model.opacity_mode': mode, 'model.opacity_floor': floor})
   model = train_lib.create_model(config)
   variables = train_lib.init_variables(config, model)
   batch = _batch(config, train=False)
@@ -354,7 +356,7 @@ def test_opacity_mode_builds_the_neck_input(root, mode):
   plain = np.asarray(_neck_input(train_lib.create_model(plain_config), variables, batch), np.float64)
   volume = np.asarray(_neck_input(model, variables, batch), np.float64)
   c = plain.shape[-1]
-  gated = plain * alpha[..., None]
+  gated = plain * (floor + (1.0 - floor) * alpha[..., None])
   if mode == 'gate':
     assert volume.shape == plain.shape
     np.testing.assert_allclose(volume, gated, rtol=1e-4, atol=1e-4)   # alpha from jit, V eager
@@ -364,8 +366,13 @@ def test_opacity_mode_builds_the_neck_input(root, mode):
     np.testing.assert_allclose(volume[..., c:2 * c], gated, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(volume[..., 2 * c], np.where(observed, alpha, 0.0), rtol=1e-4, atol=1e-5)
   assert not np.any(volume[~observed]) and np.any(volume[observed])
+  if floor == 1.0:
+    np.testing.assert_allclose(volume, plain, rtol=1e-5, atol=1e-6)
   with pytest.raises(ValueError, match='opacity_mode'):
     bad = _tiny(root, **{'model.opacity_mode': 'sum'})
+    train_lib.init_variables(bad, train_lib.create_model(bad))
+  with pytest.raises(ValueError, match='opacity_floor=1.5'):
+    bad = _tiny(root, **{'model.opacity_floor': 1.5})
     train_lib.init_variables(bad, train_lib.create_model(bad))
 
 

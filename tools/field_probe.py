@@ -14,26 +14,24 @@ learn from the whole model's dynamics (backbone, detector): the README's "What t
 
 import functools
 import json
-import os
 import time
 
 from absl import app
 from absl import flags
 import jax
 import jax.numpy as jnp
-from ml_collections import config_flags
 import numpy as np
 import optax
 
-from nerfdet_jax import config_utils
+from nerfdet_jax import cli
 from nerfdet_jax import losses
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
 from nerfdet_jax.data import pipeline
 from nerfdet_jax.models import gmlp as gmlp_lib
 
-_CONFIG = config_flags.DEFINE_config_file(
-    'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].',
+_CONFIG = cli.define_config_file(
+    'config', 'synthetic', 'A config by name or path[:variant,...].',
     lock_config=True)
 _STEPS = flags.DEFINE_integer('steps', 600, 'training steps (one scene each)')
 _SCENES = flags.DEFINE_integer('scenes', 4, 'evaluation scenes rendered every 100 steps')

@@ -11,19 +11,17 @@ draw's 10) instead of all of them.
 """
 
 import json
-import os
 
 from absl import app
 from absl import flags
-from ml_collections import config_flags
 import numpy as np
 
-from nerfdet_jax import config_utils
+from nerfdet_jax import cli
 from nerfdet_jax import nerf_bounds
 from nerfdet_jax.data import pipeline
 
-_CONFIG = config_flags.DEFINE_config_file(
-    'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].',
+_CONFIG = cli.define_config_file(
+    'config', 'synthetic', 'A config by name or path[:variant,...].',
     lock_config=True)
 _SPLIT = flags.DEFINE_string('split', None, 'Split (default: config.data.val_split).')
 _SCENES = flags.DEFINE_integer('scenes', -1, 'Scenes to measure (-1: all).')

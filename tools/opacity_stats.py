@@ -19,10 +19,10 @@ from absl import app
 from absl import flags
 import jax
 import jax.numpy as jnp
-from ml_collections import config_flags
 import numpy as np
 
 from nerfdet_jax import checkpoint
+from nerfdet_jax import cli
 from nerfdet_jax import geometry
 from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
@@ -30,7 +30,7 @@ from nerfdet_jax.data import pipeline
 from nerfdet_jax.data import synthetic
 
 _CKPT = flags.DEFINE_string('ckpt', None, 'training workdir or checkpoint step folder (not needed with --init)')
-_CONFIG = config_flags.DEFINE_config_file('config', None, 'with --init: the config to initialise', lock_config=True)
+_CONFIG = cli.define_config_file('config', None, 'with --init: the config to initialise', lock_config=True)
 _SCENES = flags.DEFINE_integer('scenes', 8, 'scenes to average over')
 _SPLIT = flags.DEFINE_string('split', None, 'dataset split (default: config.data.val_split)')
 _INIT = flags.DEFINE_bool('init', False, 'use freshly initialised variables (seed 0) instead of a checkpoint\'s')

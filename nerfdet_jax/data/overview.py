@@ -19,10 +19,9 @@ from absl import app
 from absl import flags
 
 from nerfdet_jax import cli
-from nerfdet_jax import config_utils
 
 _CONFIG = cli.define_config_file(
-    'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'), 'Config file, path[:variant,...].',
+    'config', 'synthetic', 'A config by name or path[:variant,...].',
     lock_config=True)
 _SPLIT = flags.DEFINE_string('split', None, 'Split whose views are drawn (default config.data.val_split, else '
                              'config.data.train_split).')

@@ -1,7 +1,7 @@
 """Prepares a dataset once (TFDS array_record shards; no TensorFlow needed).
 
-  python -m nerfdet_jax.data.prepare scannet --src=/data/scannet --data_dir=~/tensorflow_datasets
-  python -m nerfdet_jax.data.prepare synthetic --config=configs/synthetic.py
+  nerfdet-prepare scannet --src=/data/scannet --data_dir=~/tensorflow_datasets
+  nerfdet-prepare synthetic --config=synthetic
   python -m nerfdet_jax.data.prepare synthetic --config=configs/synthetic.py:tiny --config.data.root=/tmp/rooms
 
 `scannet` reads a folder in the ScanNet posed-images layout (README, "Preparing ScanNet") and writes
@@ -13,17 +13,14 @@ interrupted run leaves no partial output (TFDS writes to a temporary folder and 
 killed run are removed by the next one).
 """
 
-import os
 
 from absl import app
 from absl import flags
 
 from nerfdet_jax import cli
-from nerfdet_jax import config_utils
 
 _CONFIG = cli.define_config_file(
-    'config', os.path.join(config_utils.REPO_ROOT, 'configs', 'synthetic.py'),
-    'Config file, path[:variant,...] (synthetic: uses config.data).', lock_config=True)
+    'config', 'synthetic', 'A config by name or path[:variant,...] (synthetic: uses config.data).', lock_config=True)
 _SRC = flags.DEFINE_string('src', None, 'scannet: the folder in the ScanNet posed-images layout.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'Where the prepared dataset goes (default: config.data.data_dir '
                                 'for synthetic, ~/tensorflow_datasets for scannet).')
@@ -31,7 +28,7 @@ _DATA_DIR = flags.DEFINE_string('data_dir', None, 'Where the prepared dataset go
 _OVERWRITE = flags.DEFINE_bool('overwrite', False, 'scannet: rebuild a dataset that --data_dir already holds from '
                                'another source, or from this one before its files changed.')
 
-_USAGE = 'usage: python -m nerfdet_jax.data.prepare {scannet --src=DIR [--data_dir=DIR] | synthetic [--config=...]}'
+_USAGE = 'usage: nerfdet-prepare {scannet --src=DIR [--data_dir=DIR] | synthetic [--config=...]}'
 
 
 def main(argv):
@@ -53,5 +50,10 @@ def main(argv):
   print(f'Prepared: {path}')
 
 
-if __name__ == '__main__':
+def run() -> None:
+  """The `nerfdet-prepare` console script."""
   cli.run(main)
+
+
+if __name__ == '__main__':
+  run()

@@ -211,7 +211,11 @@ class NeRFDet(nn.Module):
       alpha = scaled_gradient(alpha, n.opacity_grad_scale)
       # volume * alpha[..., None], written as an einsum so that alpha's gradient is a batched dot: XLA:CPU ran
       # the multiply + channel reduction that the broadcast's transpose gives ~25x slower.
-      gated = jnp.einsum('...c,...->...c', volume, alpha)
+      if not 0.0 <= m.opacity_floor <= 1.0:
+        raise errors.ConfigError(f'config.model.opacity_floor={m.opacity_floor}: use a value in [0, 1] (0: the '
+                                 'original gate alpha * V, 1: no gating).')
+      weight = alpha if m.opacity_floor == 0.0 else m.opacity_floor + (1.0 - m.opacity_floor) * alpha
+      gated = jnp.einsum('...c,...->...c', volume, weight)
       if m.opacity_mode == 'gate':
         volume = gated
       elif m.opacity_mode == 'concat':
