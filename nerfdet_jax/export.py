@@ -82,6 +82,9 @@ def write_weights(path: str, config: ml_collections.ConfigDict, variables: dict,
   temporary = os.path.join(folder, f'.{os.path.basename(path)}.{os.getpid()}.tmp')
   try:
     save_file(flat, temporary, metadata=metadata)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(temporary, 0o666 & ~umask)       # safetensors creates its files readable by their owner alone
     os.replace(temporary, path)
   finally:
     if os.path.exists(temporary):

@@ -131,6 +131,9 @@ def test_predict_refuses_bad_arrays_by_name(run, reference):
 def test_weights_file_round_trip_and_refusal(run, reference, tmp_path):
   path, step = export.export_checkpoint(str(run['workdir']), str(tmp_path / 'model.safetensors'))
   assert step == 5
+  umask = os.umask(0)
+  os.umask(umask)
+  assert os.stat(path).st_mode & 0o777 == 0o666 & ~umask          # as any file the user writes
   config, variables, step = export.read_weights(path)
   assert step == 5 and ckpt_lib.config_hash(config) == ckpt_lib.config_hash(run['config'])
   for a, b in zip(jax.tree.leaves(variables), jax.tree.leaves(run['variables'])):

@@ -2,6 +2,7 @@
 
   nerfdet-prepare scannet --src=/data/scannet --data_dir=~/tensorflow_datasets
   nerfdet-prepare synthetic --config=synthetic
+  nerfdet-prepare capture --transforms=my_room/transforms.json --out=captures/my_room    (data/capture_import.py)
   python -m nerfdet_jax.data.prepare synthetic --config=configs/synthetic.py:tiny --config.data.root=/tmp/rooms
 
 `scannet` reads a folder in the ScanNet posed-images layout (README, "Preparing ScanNet") and writes
@@ -26,15 +27,37 @@ _DATA_DIR = flags.DEFINE_string('data_dir', None, 'Where the prepared dataset go
                                 'for synthetic, ~/tensorflow_datasets for scannet).')
 
 _OVERWRITE = flags.DEFINE_bool('overwrite', False, 'scannet: rebuild a dataset that --data_dir already holds from '
-                               'another source, or from this one before its files changed.')
+                               'another source, or from this one before its files changed; capture: replace --out.')
 
-_USAGE = 'usage: nerfdet-prepare {scannet --src=DIR [--data_dir=DIR] | synthetic [--config=...]}'
+_TRANSFORMS = flags.DEFINE_string('transforms', None, 'capture: a nerfstudio / instant-ngp transforms.json.')
+_OUT = flags.DEFINE_string('out', None, 'capture: the capture folder to write (for eval.py --scene).')
+_WORLD_UP = flags.DEFINE_enum('world_up', 'y', ['y', 'z'], 'capture: the world axis that points up in the file '
+                              '(y: ARKit-style exports, Polycam, Record3D; z: already z-up).')
+_FLOOR_HEIGHT = flags.DEFINE_float('floor_height', None, 'capture: the floor\'s height in the file\'s world after '
+                                   'the z-up turn (default: 1.4 m below the cameras\' mean height).')
+_DEPTH_UNIT = flags.DEFINE_float('depth_unit', None, 'capture: metres per stored depth value (default 0.001 for '
+                                 '16-bit PNGs, 1 for .npy).')
+
+_USAGE = ('usage: nerfdet-prepare {scannet --src=DIR [--data_dir=DIR] | synthetic [--config=...] | '
+          'capture --transforms=FILE --out=DIR}')
 
 
 def main(argv):
   from nerfdet_jax.data import builders  # pylint: disable=import-outside-toplevel
-  if len(argv) != 2 or argv[1] not in ('scannet', 'synthetic'):
+  if len(argv) != 2 or argv[1] not in ('scannet', 'synthetic', 'capture'):
     raise app.UsageError(_USAGE)
+  if argv[1] == 'capture':
+    from nerfdet_jax.data import capture_import  # pylint: disable=import-outside-toplevel
+    if not _TRANSFORMS.value or not _OUT.value:
+      raise app.UsageError('prepare capture needs --transforms=<transforms.json> and --out=<folder>.\n' + _USAGE)
+    summary = capture_import.convert_transforms(_TRANSFORMS.value, _OUT.value, world_up=_WORLD_UP.value,
+                                                floor_height=_FLOOR_HEIGHT.value, depth_unit=_DEPTH_UNIT.value,
+                                                overwrite=_OVERWRITE.value)
+    print(f'Wrote {summary["out"]}: {summary["frames"]} frames of {summary["image_size"][0]}x'
+          f'{summary["image_size"][1]} ({summary["undistorted"]} undistorted, {summary["depth_frames"]} with depth), '
+          f'floor at {summary["floor_height"]:.3f} m of the file\'s height moved to z = 0. Detect in it with '
+          f'eval.py --ckpt=RUN --scene={summary["out"]} --center_grid=cameras')
+    return
   if argv[1] == 'scannet':
     if not _SRC.value:
       raise app.UsageError('prepare scannet needs --src=<folder in the ScanNet posed-images layout>.\n' + _USAGE)
