@@ -259,12 +259,18 @@ def with_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDic
   return config
 
 
-def checkpoint_steps(workdir: str) -> list[int]:
-  """The steps of the checkpoint folders under <workdir>/checkpoints (complete or not), ascending."""
-  folder = os.path.join(workdir, CHECKPOINT_DIR)
+def step_folders(folder: str, with_state: bool = False) -> list[int]:
+  """The steps of the `<step>/` folders in `folder` (checkpoints/ or best/), ascending; with `with_state` only
+  those that hold a `state/` folder."""
   if not os.path.isdir(folder):
     return []
-  return sorted(int(name) for name in os.listdir(folder) if name.isdigit())
+  return sorted(int(name) for name in os.listdir(folder) if name.isdigit()
+                and (not with_state or os.path.isdir(os.path.join(folder, name, 'state'))))
+
+
+def checkpoint_steps(workdir: str) -> list[int]:
+  """The steps of the checkpoint folders under <workdir>/checkpoints (complete or not), ascending."""
+  return step_folders(os.path.join(workdir, CHECKPOINT_DIR))
 
 
 def check_resumable(workdir: str, config: ml_collections.ConfigDict) -> None:
@@ -379,8 +385,7 @@ def resolve_checkpoint(ckpt: str) -> tuple[str, str]:
   folder = ckpt
   if os.path.isdir(os.path.join(ckpt, CHECKPOINT_DIR)):
     folder = os.path.join(ckpt, CHECKPOINT_DIR)
-  steps = sorted(int(name) for name in os.listdir(folder) if name.isdigit()
-                 and os.path.isdir(os.path.join(folder, name, 'state')))
+  steps = step_folders(folder, with_state=True)
   if not steps:
     raise errors.MissingInputError(f'No checkpoint found under {folder!r} (expected <step>/state folders).')
   workdir = ckpt if folder != ckpt else os.path.dirname(folder)

@@ -146,40 +146,39 @@ _HELD_LOCKS: set[str] = set()
 
 
 @contextlib.contextmanager
-def _preparation_lock(data_dir: str, name: str):
+def _preparation_lock(data_dir: str, name: str, wait: bool = True):
   """One preparation at a time per <data_dir>/<name> (an exclusive flock, re-entrant within a process), with the
-  leftovers of killed preparations removed once it is held."""
+  leftovers of killed preparations removed once it is held. Yields whether it is held: always when `wait`;
+  without `wait`, False at once when another process holds it."""
   folder = os.path.join(os.path.abspath(os.path.expanduser(str(data_dir))), name)
   if folder in _HELD_LOCKS:
-    yield
+    yield True
     return
   files.ensure_writable_dir(folder, 'The dataset folder', 'choose another --data_dir (config.data.data_dir).')
-  with open(os.path.join(folder, '.prepare.lock'), 'w') as lock:
-    fcntl.flock(lock, fcntl.LOCK_EX)
+  with open(os.path.join(folder, '.prepare.lock'), 'a') as lock:
+    try:
+      fcntl.flock(lock, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      yield False
+      return
     _HELD_LOCKS.add(folder)
     try:
       _remove_leftovers(folder)
-      yield
+      yield True
     finally:
       _HELD_LOCKS.discard(folder)
       fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def _remove_leftovers_if_idle(data_dir: str, name: str) -> None:
-  """`_remove_leftovers` when no preparation of <data_dir>/<name> runs now (the lock is free); else nothing."""
+  """`_remove_leftovers` when no preparation of <data_dir>/<name> runs now (the lock is free); nothing when one
+  runs, when the folder was never prepared here (no lock file) or cannot be written (a shared read-only copy)."""
   folder = os.path.join(os.path.abspath(os.path.expanduser(str(data_dir))), name)
-  lock_path = os.path.join(folder, '.prepare.lock')
-  if folder in _HELD_LOCKS or not os.path.exists(lock_path):
+  if (folder in _HELD_LOCKS or not os.path.exists(os.path.join(folder, '.prepare.lock'))
+      or not os.access(folder, os.W_OK)):
     return
-  with open(lock_path, 'a') as lock:
-    try:
-      fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-      return
-    try:
-      _remove_leftovers(folder)
-    finally:
-      fcntl.flock(lock, fcntl.LOCK_UN)
+  with _preparation_lock(data_dir, name, wait=False):
+    pass
 
 
 def _remove_leftovers(folder: str) -> None:
