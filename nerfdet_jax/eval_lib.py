@@ -131,11 +131,12 @@ class Evaluator:
 
     Returns (results, predictions): results holds the indoor_map keys (`mAP_0.25`, `<class>_AP_0.25`, ...);
     predictions is one dict per scene (scene_id, boxes [K, 6], scores [K], labels [K]) with only valid
-    detections. With a `logger` and a `step`, the histograms of the observed voxels' opacity ('val/opacity') and of
-    the detections' scores ('val/scores') are logged. When out_dir is given (process 0), writes results.json and predictions.json there, the pictures of
+    detections. When out_dir is given (process 0), writes results.json and predictions.json there, the pictures of
     the first `visualize` scenes of process 0 into out_dir/visualize (`scene_pictures`) and, with `nvs`, the
     rendered views into out_dir/nvs. With a `logger` (train_lib.MetricLogger) and a `step`, the box overlay of the
-    first scene is logged as the image 'val/boxes' at that step. A NeRF-only model is evaluated by its novel views.
+    first scene is logged as the image 'val/boxes' at that step, and the histograms of the observed voxels'
+    opacity ('val/opacity') and of the detections' scores ('val/scores'). A NeRF-only model is evaluated by its
+    novel views.
     The per-class AP table is logged unless `log_table` is False (eval.py prints it instead). results.json also
     holds `provenance` (checkpoint folder and step, split, views, seed, config hash, version: `provenance`).
     """
@@ -152,52 +153,53 @@ class Evaluator:
     alpha_counts = np.zeros((HISTOGRAM_BINS,), np.int64)
     num_evaluated = 0
     pictured, overlay_logged = 0, logger is None or step is None or not detector
-    for host_batch in loader:
-      batch = sharding.device_batch(host_batch, self.mesh)
-      dets = _to_host(predict(variables, batch)) if detector else None
-      if detector and jax.process_index() == 0 and (pictured < visualize or not overlay_logged):
-        # Pictures of process 0's own scenes, which come first in the detections gathered in process order.
-        for s in range(host_batch['images'].shape[0]):
-          if not host_batch['scene_valid'][s] or (pictured >= visualize and overlay_logged):
+    with loader:                     # the workers stop and their shared memory is freed, break or not
+      for host_batch in loader:
+        batch = sharding.device_batch(host_batch, self.mesh)
+        dets = _to_host(predict(variables, batch)) if detector else None
+        if detector and jax.process_index() == 0 and (pictured < visualize or not overlay_logged):
+          # Pictures of process 0's own scenes, which come first in the detections gathered in process order.
+          for s in range(host_batch['images'].shape[0]):
+            if not host_batch['scene_valid'][s] or (pictured >= visualize and overlay_logged):
+              continue
+            scene = {k: v[s] for k, v in host_batch.items()}
+            keep = np.asarray(dets['valid'][s], bool)
+            prediction = {k: np.asarray(dets[k][s])[keep] for k in ('boxes', 'scores', 'labels')}
+            mask = np.asarray(scene['box_mask'], bool)
+            gt_boxes, gt_labels = scene['boxes'][mask], scene['labels'][mask]
+            if not overlay_logged:
+              pictures = pics.view_pictures(config, scene, prediction, gt_boxes)
+              if pictures:
+                logger.image('val/boxes', np.concatenate(pics.with_gaps(pictures), axis=1), step)
+              overlay_logged = True
+            if pictured < visualize and out_dir:
+              pics.scene_pictures(config, scene, prediction, gt_boxes, gt_labels, os.path.join(out_dir, 'visualize'))
+              pictured += 1
+        scene_ids = _gather_strings(host_batch['scene_id'])
+        scene_valid = _gather_host(host_batch['scene_valid'])
+        gt_boxes, gt_labels = _gather_host(host_batch['boxes']), _gather_host(host_batch['labels'])
+        gt_mask = _gather_host(host_batch['box_mask'])
+        for s in range(len(scene_ids)):
+          if not scene_valid[s]:
             continue
-          scene = {k: v[s] for k, v in host_batch.items()}
+          num_evaluated += 1
+          if not detector:
+            continue
           keep = np.asarray(dets['valid'][s], bool)
-          prediction = {k: np.asarray(dets[k][s])[keep] for k in ('boxes', 'scores', 'labels')}
-          mask = np.asarray(scene['box_mask'], bool)
-          gt_boxes, gt_labels = scene['boxes'][mask], scene['labels'][mask]
-          if not overlay_logged:
-            pictures = pics.view_pictures(config, scene, prediction, gt_boxes)
-            if pictures:
-              logger.image('val/boxes', np.concatenate(pics.with_gaps(pictures), axis=1), step)
-            overlay_logged = True
-          if pictured < visualize and out_dir:
-            pics.scene_pictures(config, scene, prediction, gt_boxes, gt_labels, os.path.join(out_dir, 'visualize'))
-            pictured += 1
-      scene_ids = _gather_strings(host_batch['scene_id'])
-      scene_valid = _gather_host(host_batch['scene_valid'])
-      gt_boxes, gt_labels = _gather_host(host_batch['boxes']), _gather_host(host_batch['labels'])
-      gt_mask = _gather_host(host_batch['box_mask'])
-      for s in range(len(scene_ids)):
-        if not scene_valid[s]:
-          continue
-        num_evaluated += 1
-        if not detector:
-          continue
-        keep = np.asarray(dets['valid'][s], bool)
-        predictions.append({'scene_id': str(scene_ids[s]), 'boxes': np.asarray(dets['boxes'][s])[keep],
-                            'scores': np.asarray(dets['scores'][s])[keep],
-                            'labels': np.asarray(dets['labels'][s])[keep]})
-        mask = np.asarray(gt_mask[s], bool)
-        ground_truths.append({'boxes': np.asarray(gt_boxes[s])[mask], 'labels': np.asarray(gt_labels[s])[mask]})
-        if len(predictions) <= max_scenes or max_scenes <= 0:
-          alpha_counts = alpha_counts + np.asarray(dets['alpha_counts'][s], np.int64)
-      if nvs:
-        nvs_records.extend(novel_views.render_novel_views(config, self.model, variables, host_batch, out_dir,
-                                                          render=render))
-      if 0 < max_scenes <= num_evaluated:
-        predictions, ground_truths = predictions[:max_scenes], ground_truths[:max_scenes]
-        num_evaluated = max_scenes
-        break
+          predictions.append({'scene_id': str(scene_ids[s]), 'boxes': np.asarray(dets['boxes'][s])[keep],
+                              'scores': np.asarray(dets['scores'][s])[keep],
+                              'labels': np.asarray(dets['labels'][s])[keep]})
+          mask = np.asarray(gt_mask[s], bool)
+          ground_truths.append({'boxes': np.asarray(gt_boxes[s])[mask], 'labels': np.asarray(gt_labels[s])[mask]})
+          if len(predictions) <= max_scenes or max_scenes <= 0:
+            alpha_counts = alpha_counts + np.asarray(dets['alpha_counts'][s], np.int64)
+        if nvs:
+          nvs_records.extend(novel_views.render_novel_views(config, self.model, variables, host_batch, out_dir,
+                                                            render=render))
+        if 0 < max_scenes <= num_evaluated:
+          predictions, ground_truths = predictions[:max_scenes], ground_truths[:max_scenes]
+          num_evaluated = max_scenes
+          break
     if detector and logger is not None and step is not None:
       edges = np.linspace(0.0, 1.0, HISTOGRAM_BINS + 1)
       if config.model.use_opacity:

@@ -396,6 +396,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict
     progress.close()
     logger.close()
     checkpoints.close()
+    loader.close()
   return results
 
 

@@ -384,3 +384,24 @@ def test_leftovers_of_killed_writers_are_removed_on_the_next_use(dirs, caplog):
   messages = ' '.join(r.getMessage() for r in caplog.records)
   assert 'half-written scene folder' in messages and f'incomplete.ABC123_{dataset.name}' in messages
   shutil.rmtree(incomplete)
+
+
+def test_closing_a_loader_stops_its_workers_and_a_new_pass_starts_over(dirs):
+  """An evaluation that stops early (max_scenes) closes its loader: the grain worker processes end at once
+  (their prefetched batches' shared memory freed with them), and iterating again starts from the first batch."""
+  import multiprocessing  # pylint: disable=import-outside-toplevel
+  config = _config(*dirs)
+  with config.unlocked():
+    config.runtime.worker_count = 1
+  before = set(multiprocessing.active_children())
+  loader = _loader(config, 'validation', train=False, batch_size=1)
+  first = next(loader)
+  assert set(multiprocessing.active_children()) - before          # a worker runs
+  with loader:
+    pass
+  assert not set(multiprocessing.active_children()) - before      # and has ended
+  again = next(loader)
+  assert again['scene_id'][0] == first['scene_id'][0]
+  np.testing.assert_array_equal(again['images'], first['images'])
+  loader.close()
+  loader.close()                                                  # idempotent

@@ -212,6 +212,24 @@ class SceneLoader:
     if start is not None:
       start()
 
+  def close(self) -> None:
+    """Stops the worker processes and frees the shared memory of the batches they prefetched and nobody took
+    (left alone, an abandoned iterator leaks them into /dev/shm at exit). Idempotent; a later `next` starts over."""
+    if self._iterator is None:
+      return
+    # grain's DataLoaderIterator holds the dataset iterator chain, whose close() stops the workers recursively.
+    chain = getattr(self._iterator, '_iterator', self._iterator)
+    close = getattr(chain, 'close', None)
+    if close is not None:
+      close()
+    self._iterator = None
+
+  def __enter__(self) -> 'SceneLoader':
+    return self
+
+  def __exit__(self, *exc_info) -> None:
+    self.close()
+
 
 def _split_scenes(data_config, split: str) -> tuple[str, list[dict]]:
   path = builders.ensure_prepared(data_config)
