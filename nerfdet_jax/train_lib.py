@@ -27,6 +27,7 @@ from nerfdet_jax import objective
 from nerfdet_jax import pretrained
 from nerfdet_jax import sharding
 from nerfdet_jax.data import pipeline
+from nerfdet_jax.data import transforms
 from nerfdet_jax.models import nerfdet
 from nerfdet_jax.models import resnet
 
@@ -51,8 +52,7 @@ def create_model(config: ml_collections.ConfigDict) -> nerfdet.NeRFDet:
 def example_batch(config: ml_collections.ConfigDict, num_scenes: int = 1, train: bool = True) -> dict:
   """A zero batch with the shapes of the batch contract (for initialisation and compilation)."""
   d = config.data
-  n_images, n_targets = ((d.train_n_images, d.train_target_views) if train
-                         else (d.eval_n_images, d.eval_target_views))
+  n_images, n_targets = transforms.view_counts(config, train=train)
   views, h, w = n_images - n_targets, *d.image_size
   eye = np.broadcast_to(np.eye(4, dtype=np.float32), (num_scenes, views, 4, 4))
   intr = np.broadcast_to(np.array([[w, 0, w / 2], [0, w, h / 2], [0, 0, 1]], np.float32), (num_scenes, views, 3, 3))

@@ -4,6 +4,7 @@ checkpoints, resumption (also after SIGKILL, bitwise), refusal of an incompatibl
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -280,3 +281,37 @@ def test_user_errors_are_one_message_without_a_traceback(data_flags, tmp_path):
                            f'--src={tmp_path / "not_a_dataset"}', f'--data_dir={tmp_path / "tfds"}'],
                           cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
   assert 'posed_images' in _user_error(result) and not (tmp_path / 'tfds').exists()
+
+
+def _prepare_scannet(src, data_dir):
+  return subprocess.run([sys.executable, '-m', 'nerfdet_jax.data.prepare', 'scannet', f'--src={src}',
+                         f'--data_dir={data_dir}'], cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
+
+
+def test_more_user_errors_name_the_file_or_field(data_flags, tmp_path, scannet_mini_root):
+  """Split lists naming only absent scenes, an empty scene folder, a data_dir under a file, a run folder without a
+  checkpoint, more targets than drawn views: one message each, and nothing half-written under data_dir."""
+  absent = tmp_path / 'absent'
+  shutil.copytree(scannet_mini_root, absent)
+  (absent / 'meta_data' / 'scannetv2_train.txt').write_text('scene9999_00\n')
+  stderr = _user_error(_prepare_scannet(absent, tmp_path / 'tfds_a'))
+  assert 'scannetv2_train.txt lists (first: scene9999_00) has a folder in' in stderr
+  assert not (tmp_path / 'tfds_a').exists()
+  empty = tmp_path / 'empty'
+  shutil.copytree(scannet_mini_root, empty)
+  for name in os.listdir(empty / 'posed_images' / 'scene0000_00'):
+    os.remove(empty / 'posed_images' / 'scene0000_00' / name)
+  stderr = _user_error(_prepare_scannet(empty, tmp_path / 'tfds_e'))
+  assert 'scene0000_00/intrinsic.txt is missing' in stderr
+  # Only the (released) preparation lock remains: no TFDS skeleton, no temporary folder.
+  assert sorted(str(p.relative_to(tmp_path / 'tfds_e')) for p in (tmp_path / 'tfds_e').rglob('*')) == [
+      'scannet_multiview', os.path.join('scannet_multiview', '.prepare.lock')]
+  (tmp_path / 'a_file').write_text('')
+  stderr = _user_error(_prepare_scannet(scannet_mini_root, tmp_path / 'a_file' / 'tfds'))
+  assert 'a_file/tfds/scannet_multiview cannot be written (Not a directory)' in stderr
+  (tmp_path / 'no_checkpoint').mkdir()
+  result = subprocess.run([sys.executable, os.path.join(REPO, 'eval.py'), f'--ckpt={tmp_path / "no_checkpoint"}'],
+                          cwd=REPO, env=_env(), capture_output=True, text=True, timeout=600)
+  assert 'No checkpoint found under' in _user_error(result)
+  stderr = _user_error(_train(tmp_path / 'views', data_flags, '--config.data.train_target_views=5', check=False))
+  assert 'config.data.train_n_images (5) must exceed config.data.train_target_views (5)' in stderr

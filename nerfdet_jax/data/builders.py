@@ -85,6 +85,7 @@ class ScannetMultiview(tfds.core.GeneratorBasedBuilder):
     if type(self) is ScannetMultiview:   # the synthetic rooms are a function of their settings (the config name)
       self.info.metadata['source_fingerprint'] = scannet.source_fingerprint(root)
     self.info.metadata['scenes'] = {}
+    scannet.check_splits(root)
     return {split: self._generate_examples(root, split) for split in splits}
 
   def _generate_examples(self, root: str, split: str):
@@ -201,10 +202,22 @@ def _remove_leftovers(folder: str) -> None:
 def _prepare(builder_class, config_name: str, source_root: str, data_dir: str) -> str:
   known = {c.name for c in builder_class.BUILDER_CONFIGS}
   config = config_name if config_name in known else tfds.core.BuilderConfig(name=config_name)
+  root = os.path.abspath(os.path.expanduser(data_dir))
+  # The folders TFDS makes before it reads the source: removed again when the preparation fails, unless they were
+  # there before (TFDS's own temporary folder goes with it, and a dataset found complete is never touched).
+  skeleton = [os.path.join(root, builder_class.name, config_name), os.path.join(root, builder_class.name, '.config'),
+              os.path.join(root, 'downloads')]
   with _preparation_lock(data_dir, builder_class.name):
-    builder = builder_class(data_dir=os.path.abspath(os.path.expanduser(data_dir)), config=config,
-                            file_format='array_record')
-    builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=source_root))
+    existed = {path for path in skeleton if os.path.exists(path)}
+    try:
+      builder = builder_class(data_dir=root, config=config, file_format='array_record')
+      builder.download_and_prepare(download_config=tfds.download.DownloadConfig(manual_dir=source_root))
+    except BaseException:
+      for path in skeleton:
+        if path in existed or (path.endswith('downloads') and any(names for _, _, names in os.walk(path))):
+          continue                   # there before, or TFDS downloads (none for these builders) in it
+        shutil.rmtree(path, ignore_errors=True)
+      raise
     return str(builder.data_dir)
 
 
@@ -220,6 +233,7 @@ def prepare_scannet(src: str, data_dir: str, *, overwrite: bool = False) -> str:
   written first; the old one is removed only once it is complete) and refused without.
   """
   root = scannet.check_root(src)
+  scannet.check_splits(root)         # before anything is written under data_dir
   path = os.path.join(os.path.abspath(os.path.expanduser(data_dir)), ScannetMultiview.name, 'default',
                       DATASET_VERSION)
   with _preparation_lock(data_dir, ScannetMultiview.name):

@@ -100,6 +100,17 @@ def available_splits(root: str) -> dict[str, list[str]]:
   return splits
 
 
+def check_splits(root: str) -> None:
+  """Refuses a split list none of whose scenes has a posed_images folder (a list of another export, or scene ids
+  with a typo), naming the list and its first ids."""
+  for split, scenes in available_splits(root).items():
+    if not list_scenes(root, split):
+      raise SceneDataError(
+          f'None of the {len(scenes)} scenes that {os.path.join(root, "meta_data", SPLIT_FILES[split])} lists '
+          f'(first: {", ".join(scenes[:3]) or "none: the file is empty"}) has a folder in '
+          f'{os.path.join(root, "posed_images")}: fix the list or export those scenes.')
+
+
 def list_scenes(root: str, split: str) -> list[str]:
   """Scene ids of a split whose posed_images folder exists (listed but absent scenes are warned about)."""
   splits = available_splits(root)

@@ -50,14 +50,21 @@ class SceneOptions:
   unpadded_hw: tuple[int, int] | None = None  # config.model.original.image_hw when set: every frame must resize to it
 
 
-def scene_options(config, *, train: bool) -> SceneOptions:
+def view_counts(config, *, train: bool) -> tuple[int, int]:
+  """(frames drawn, of which held-out targets) of a training or evaluation scene, checked: at least one source."""
   d = config.data
   n_images, n_targets = ((d.train_n_images, d.train_target_views) if train else
                          (d.eval_n_images, d.eval_target_views))
   if not 0 <= n_targets < n_images:
     which = 'train' if train else 'eval'
     raise errors.ConfigError(f'config.data.{which}_n_images ({n_images}) must exceed config.data.{which}_target_views '
-                     f'({n_targets}) >= 0: the sources are the drawn frames that are not targets.')
+                             f'({n_targets}) >= 0: the sources are the drawn frames that are not targets.')
+  return int(n_images), int(n_targets)
+
+
+def scene_options(config, *, train: bool) -> SceneOptions:
+  d = config.data
+  n_images, n_targets = view_counts(config, train=train)
   return SceneOptions(
       n_images=int(n_images), n_targets=int(n_targets), image_size=tuple(int(v) for v in d.image_size),
       use_depth=bool(d.use_depth), origin=tuple(float(v) for v in d.origin),
