@@ -61,12 +61,15 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   n.n_samples = 32
   # The NeRF branch that learns the rooms (README, "What the NeRF branch learns"; `:nerf_original` restores the
   # original's choices): a density that starts transparent and is integrated over the sample spacing, the
-  # colour as a learnt correction on top of the sources' mean colour, and the detection loss kept off the G-MLP.
+  # colour as a learnt correction on top of the sources' mean colour, the detection loss kept off the G-MLP, and
+  # the gate floored at 0.5 (the neck reads (0.5 + 0.5 alpha) V: the original's alpha V hides the object
+  # interiors the NeRF branch never sees and costs 4-7 points of mAP@0.25 here).
   n.density_activation = 'softplus'
   n.density_bias = -1.0
   n.alpha_spacing = True
   n.color_mode = 'residual'
   n.opacity_grad_scale = 0.0
+  m.opacity_floor = 0.5
 
   h.nms_pre = 500
   h.max_outputs = 200

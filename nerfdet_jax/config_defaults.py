@@ -229,16 +229,19 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     # The opacity is still computed (for the logs' alpha statistics); nothing downstream uses it.
     c.model.detector = False
   elif variant == 'nerf_learns':
-    # The NeRF branch of the synthetic default on any dataset (README, "What the NeRF branch learns").
+    # The NeRF branch of the synthetic default on any dataset (README, "What the NeRF branch learns"), with its
+    # floored gate.
     n = c.nerf
     n.density_activation, n.density_bias, n.alpha_spacing = 'softplus', -1.0, True
     n.color_mode, n.opacity_grad_scale = 'residual', 0.0
+    c.model.opacity_floor = 0.5
   elif variant == 'nerf_original':
     # The original's NeRF branch: ReLU density per sample, no spacing, C-MLP colour, detection gradient into
-    # the G-MLP.
+    # the G-MLP, the gate alpha V without a floor.
     n = c.nerf
     n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
     n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
+    c.model.opacity_floor = 0.0
   elif variant == 'original':
     # The original's computation throughout (the released checkpoints' model), its NeRF branch included.
     apply_common_variant(c, 'nerf_original')

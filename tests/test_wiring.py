@@ -309,10 +309,13 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
                                                                                            1.0, 1.0, 0)
   scannet = config_utils.load_config('configs/scannet.py').nerf
   assert (scannet.density_activation, scannet.color_mode, scannet.opacity_grad_scale) == ('relu', 'mlp', 1.0)
-  learns = config_utils.load_config('configs/scannet.py:nerf_learns').nerf
-  default = _tiny(root).nerf
+  learns = config_utils.load_config('configs/scannet.py:nerf_learns')
+  default = _tiny(root)
   for key in ('density_activation', 'density_bias', 'alpha_spacing', 'color_mode', 'opacity_grad_scale'):
-    assert learns[key] == default[key], key
+    assert learns.nerf[key] == default.nerf[key], key
+  assert learns.model.opacity_floor == default.model.opacity_floor == 0.5
+  assert _tiny(root, 'nerf_original').model.opacity_floor == 0.0
+  assert config_utils.load_config('configs/scannet.py').model.opacity_floor == 0.0
 
 
 class _NeckInput(Exception):
