@@ -16,6 +16,7 @@ from typing import Any
 
 from absl import app
 from absl import flags
+from flax import traverse_util
 import jax
 import ml_collections
 import numpy as np
@@ -35,28 +36,16 @@ def is_weights_file(path: str | None) -> bool:
   return bool(path) and str(path).endswith(SUFFIX)
 
 
-def _flatten(tree: Any, prefix: str = '') -> dict[str, np.ndarray]:
-  out = {}
-  for key, value in tree.items():
-    name = f'{prefix}/{key}' if prefix else str(key)
-    if '/' in str(key):
-      raise ValueError(f'parameter name {key!r} contains "/"')
-    if isinstance(value, dict):
-      out.update(_flatten(value, name))
-    else:
-      out[name] = np.require(np.asarray(value), requirements='C')   # (ascontiguousarray makes 0-d 1-d)
-  return out
+def _flatten(tree: Any) -> dict[str, Any]:
+  """{'params': {'backbone': {...}}} -> {'params/backbone/...': leaf} (flax's flatten_dict with '/')."""
+  flat = traverse_util.flatten_dict(tree, sep='/')
+  if len(flat) != len(traverse_util.flatten_dict(tree)):
+    raise ValueError('a parameter name contains "/"')
+  return flat
 
 
-def _unflatten(flat: dict[str, np.ndarray]) -> dict:
-  tree: dict = {}
-  for name, value in flat.items():
-    *parents, leaf = name.split('/')
-    node = tree
-    for part in parents:
-      node = node.setdefault(part, {})
-    node[leaf] = value
-  return tree
+def _unflatten(flat: dict[str, Any]) -> dict:
+  return traverse_util.unflatten_dict(flat, sep='/')
 
 
 def write_weights(path: str, config: ml_collections.ConfigDict, variables: dict, step: int,
@@ -69,7 +58,9 @@ def write_weights(path: str, config: ml_collections.ConfigDict, variables: dict,
     raise errors.ConfigError(f'--out={path}: a weights file ends with {SUFFIX}.')
   if os.path.exists(path) and not overwrite:
     raise errors.OutputExistsError(f'{path} exists: pass --overwrite to replace it, or another --out.')
-  flat = _flatten({k: jax.device_get(variables[k]) for k in _COLLECTIONS if k in variables})
+  host = jax.device_get({k: variables[k] for k in _COLLECTIONS if k in variables})
+  # np.require keeps 0-d arrays 0-d (np.ascontiguousarray would make them 1-d).
+  flat = {name: np.require(np.asarray(value), requirements='C') for name, value in _flatten(host).items()}
   # safetensors stores a 0-d array as shape (1,): the names of the scalars are kept to restore their shape.
   scalars = sorted(name for name, value in flat.items() if value.ndim == 0)
   flat = {name: value.reshape(1) if value.ndim == 0 else value for name, value in flat.items()}
@@ -137,7 +128,7 @@ def read_weights(path: str, config: ml_collections.ConfigDict | None = None
   model_config = ckpt_lib.with_defaults(config if config is not None else saved)
   model = train_lib.create_model(model_config)
   abstract = train_lib.init_variables(model_config, model, abstract=True)
-  expected = {name: tuple(v.shape) for name, v in _flatten_abstract(
+  expected = {name: tuple(v.shape) for name, v in _flatten(
       {k: abstract[k] for k in _COLLECTIONS if k in abstract}).items()}
   found = {name: tuple(v.shape) for name, v in flat.items()}
   differences = _shape_differences(expected, found)
@@ -146,14 +137,6 @@ def read_weights(path: str, config: ml_collections.ConfigDict | None = None
         f'The arrays of {path} do not fit the model of its config (written by version '
         f'{metadata.get("version", "?")}, this is {nerfdet_jax.__version__}):\n' + '\n'.join(differences))
   return saved, _unflatten(flat), int(metadata.get('step', 0))
-
-
-def _flatten_abstract(tree: Any, prefix: str = '') -> dict[str, Any]:
-  out = {}
-  for key, value in tree.items():
-    name = f'{prefix}/{key}' if prefix else str(key)
-    out.update(_flatten_abstract(value, name) if isinstance(value, dict) else {name: value})
-  return out
 
 
 def export_checkpoint(ckpt: str, out: str, overwrite: bool = False) -> tuple[str, int]:

@@ -121,20 +121,19 @@ class Predictor:
     return capture.grid_origin(rule, self.config.data.origin, np.asarray(cam2world, np.float64).reshape(-1, 4, 4))
 
   def _batch(self, images, intrinsics, world2cam, origin, target_intrinsics=None, target_world2cam=None) -> dict:
+    """The batch contract of one scene: the zero batch of `train_lib.example_batch` (no boxes) with these views,
+    and no target view or the one to render (its pixels unused)."""
     height, width = self.config.data.image_size
     num_targets = 0 if target_intrinsics is None else 1
-    max_boxes = int(self.config.data.max_boxes)
-    batch = {
-        'images': images, 'intrinsics': intrinsics, 'world2cam': world2cam,
-        'target_images': np.zeros((num_targets, height, width, 3), np.uint8),
-        'target_intrinsics': (np.zeros((0, 3, 3), np.float32) if target_intrinsics is None
-                              else target_intrinsics.astype(np.float32)),
-        'target_world2cam': (np.zeros((0, 4, 4), np.float32) if target_world2cam is None
-                             else target_world2cam.astype(np.float32)),
-        'target_depth': np.zeros((num_targets, height, width), np.float32),
-        'origin': np.asarray(origin, np.float32),
-        'boxes': np.zeros((max_boxes, 6), np.float32), 'labels': np.full((max_boxes,), -1, np.int32),
-        'box_mask': np.zeros((max_boxes,), bool), 'scene_valid': np.bool_(True)}
+    batch = {k: v[0] for k, v in train_lib.example_batch(self.config, 1, train=False).items()}
+    batch.update(
+        images=images, intrinsics=intrinsics, world2cam=world2cam, origin=np.asarray(origin, np.float32),
+        target_images=np.zeros((num_targets, height, width, 3), np.uint8),
+        target_intrinsics=np.zeros((0, 3, 3)) if target_intrinsics is None else target_intrinsics,
+        target_world2cam=np.zeros((0, 4, 4)) if target_world2cam is None else target_world2cam,
+        target_depth=np.zeros((num_targets, height, width), np.float32))
+    batch['target_intrinsics'] = batch['target_intrinsics'].astype(np.float32)
+    batch['target_world2cam'] = batch['target_world2cam'].astype(np.float32)
     return sharding.device_batch({k: np.asarray(v)[None] for k, v in batch.items()}, self._mesh)
 
   # ------------------------------------------------------------------------------------------- calls
