@@ -127,6 +127,8 @@ def base_config() -> ml_collections.ConfigDict:
   n.depth_supervision = False
   n.photometric_weight = 1.0
   n.depth_weight = 1.0
+  n.distortion_weight = 0.0             # mip-NeRF 360's distortion loss on the ray weights, per metre
+                                        # (`rendering.distortion`; the original has none: 0)
   n.render_chunk = 2048                 # rays per chunk when rendering whole images at evaluation
   # The density field. The original: sigma = ReLU(head), alpha = 1 - exp(-sigma) per sample (no spacing), the
   # G-MLP fed exp(-var) of colours in [0, 1] (a variance of a few thousandths: the input is ~1 everywhere).

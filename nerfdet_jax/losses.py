@@ -136,6 +136,13 @@ def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array) -> Array:
   return jnp.sum(jnp.where(weight > 0, weight * squared, 0.0)) / (jnp.sum(weight) + 1e-6)
 
 
+def masked_mean(values: Array, mask: Array) -> Array:
+  """sum_r m_r v_r / (sum_r m_r + 1e-6) over [R] values; 0 when every entry is masked (masked values may be
+  non-finite)."""
+  weight = jnp.asarray(mask, jnp.float32)
+  return jnp.sum(jnp.where(weight > 0, weight * values.astype(jnp.float32), 0.0)) / (jnp.sum(weight) + 1e-6)
+
+
 def depth_loss(pred_depth: Array, target_depth: Array, mask: Array) -> Array:
   """Masked L1 depth loss: sum_r m_r |pred_r - gt_r| / (sum_r m_r + 1e-6).
 

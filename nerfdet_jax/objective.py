@@ -57,7 +57,7 @@ def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict
 
   Returns:
     dict of scalars: 'total', 'cls', 'centerness', 'bbox', 'n_pos' (with the detector), 'photometric' / 'depth' /
-    'ray_valid' (the fraction of rays in the photometric loss) when the NeRF branch ran ('photometric_coarse'
+    'distortion' / 'ray_valid' (the fraction of rays in the photometric loss) when the NeRF branch ran ('photometric_coarse'
     too with coarse-to-fine samples), and the diagnostics of
     `nerf_diagnostics` (not part of the total).
   """
@@ -81,6 +81,10 @@ def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict
       depth = jax.vmap(losses.depth_loss)(rays['depth'], rays['target_depth'], rays['valid'])
       terms['depth'] = jnp.mean(depth)
       total = total + n.depth_weight * terms['depth']
+    # The weights' spread along the rays (metres, `rendering.distortion`), logged always, a loss when weighted.
+    terms['distortion'] = jnp.mean(jax.vmap(losses.masked_mean)(rays['distortion'], rays['valid']))
+    if n.distortion_weight > 0:
+      total = total + n.distortion_weight * terms['distortion']
   terms.update(nerf_diagnostics(outputs, with_alpha=bool(config.model.use_opacity)))
   terms['total'] = total
   return terms

@@ -97,6 +97,29 @@ def volume_render(sigma: Array, rgb: Array, t: Array, deltas: Array | None = Non
               opacity=opacity)
 
 
+def distortion(weights: Array, t: Array, deltas: Array) -> Array:
+  """The distortion of one ray's weights (mip-NeRF 360, eq. 15), in metres.
+
+  L = sum_ij w_i w_j |t_i - t_j| + 1/3 sum_i w_i^2 delta_i: the first term is small when the weight sits in one
+  place along the ray, the second when it sits in short intervals. It is the expected distance between two points
+  drawn from the piecewise-constant weight distribution (each sample's weight spread uniformly over its interval
+  of length delta_i around t_i), so it is 0 only for no weight at all; for a unit weight in one interval it is
+  delta / 3, for a unit weight spread evenly over a length l it tends to l / 3.
+
+  Args:
+    weights: [S] compositing weights.
+    t: [S] sample depths, metres.
+    deltas: [S] each sample's interval length, metres (`sample_spacing` or the steps between samples).
+
+  Returns:
+    scalar float32.
+  """
+  w = weights.astype(jnp.float32)
+  t = t.astype(jnp.float32)
+  between = jnp.sum(w[:, None] * w[None, :] * jnp.abs(t[:, None] - t[None, :]))
+  return between + jnp.sum(jnp.square(w) * deltas.astype(jnp.float32)) / 3.0
+
+
 def stratified_samples(rng: Array | None, n_samples: int, near: float, far: float, *,
                        batch_shape: Sequence[int] = ()) -> Array:
   """Sample depths on [near, far]: the inclusive linspace, or with `rng` jittered within each sample's bin.
@@ -253,7 +276,8 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     depth_bounds: as `volume_render`.
 
   Returns:
-    dict(rgb [3], depth [], opacity [], weights [S (+ Sf)], observed [S] bool, valid [] bool) and, with
+    dict(rgb [3], depth [], opacity [], weights [S (+ Sf)], distortion [] (`distortion` of the weights over
+    the camera depths t, deltas the steps of t), observed [S] bool, valid [] bool) and, with
     fine_u, coarse_rgb [3], coarse_depth [] of the coarse samples alone. The observed / valid rules use the
     coarse samples.
   """
@@ -269,7 +293,10 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
 
   def composite(ts, points, stats):
     sigma, rgb = field_fn(points, stats, direction)
-    return volume_render(sigma, rgb, ts, sample_spacing(ts, direction) if spacing else None, depth_bounds)
+    out = volume_render(sigma, rgb, ts, sample_spacing(ts, direction) if spacing else None, depth_bounds)
+    steps = jnp.diff(ts.astype(jnp.float32))
+    out['distortion'] = distortion(out['weights'], ts, jnp.concatenate([steps, steps[-1:]]))
+    return out
 
   points, stats, n_views = statistics(t)
   out = composite(t, points, stats)
@@ -308,7 +335,8 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
     the rest: as `render_ray`.
 
   Returns:
-    dict(rgb [R, 3], depth [R], opacity [R], weights [R, S], observed [R, S] bool, valid [R] bool).
+    dict(rgb [R, 3], depth [R], opacity [R], weights [R, S], distortion [R], observed [R, S] bool,
+    valid [R] bool).
   """
   bounds = (jnp.min(t), jnp.max(t)) if batch_depth_clamp else None
 

@@ -383,6 +383,44 @@ def test_sample_spacing_and_rendering_with_deltas():
   np.testing.assert_allclose(one['opacity'], 1 - np.exp(-0.6), rtol=1e-6)
 
 
+def test_distortion_closed_forms_and_against_integration():
+  t = np.array([1.0, 1.5, 2.0, 2.5, 3.0], np.float32)
+  deltas = np.full(5, 0.5, np.float32)
+  unit = np.array([0, 0, 1, 0, 0], np.float32)
+  # A unit weight in one interval: the expected distance of two uniform points in it, delta / 3.
+  np.testing.assert_allclose(rendering.distortion(unit, t, deltas), 0.5 / 3, rtol=1e-6)
+  # Halves 1.5 m apart: 2 * 0.25 * 1.5 + (0.25 + 0.25) * 0.5 / 3.
+  halves = np.array([0.5, 0, 0, 0.5, 0], np.float32)
+  np.testing.assert_allclose(rendering.distortion(halves, t, deltas), 0.75 + 0.5 * 0.5 / 3, rtol=1e-6)
+  np.testing.assert_allclose(rendering.distortion(np.zeros(5, np.float32), t, deltas), 0.0)
+  # Any weights on tiling intervals: E|X - Y| for X, Y drawn from the piecewise-constant density, integrated on a
+  # fine grid (an independent computation of the same number).
+  weights = np.random.default_rng(0).uniform(size=5).astype(np.float32) * 0.3
+  x = np.linspace(0.75, 3.25, 5001)[:-1] + 0.25 / 1000
+  density = weights[np.minimum(((x - 0.75) / 0.5).astype(int), 4)] / 0.5
+  mass = density * (x[1] - x[0])
+  want = np.sum(mass[:, None] * mass[None, :] * np.abs(x[:, None] - x[None, :]))
+  np.testing.assert_allclose(rendering.distortion(weights, t, deltas), want, rtol=1e-3)
+  check_grads(lambda w: rendering.distortion(w, t, deltas), (weights,), order=1, modes=('rev',), atol=1e-2,
+              rtol=1e-2)
+  # The weight pulled together costs less than the same weight spread: the gradient moves weight inwards.
+  grad = jax.grad(lambda w: rendering.distortion(w, t, deltas))(halves)
+  assert float(grad[1]) < float(grad[0]) and float(grad[2]) < float(grad[4])
+
+
+def test_render_ray_distortion_matches_its_weights():
+  images, features, world2cam, intrinsics, stride = _sources()
+  t = jnp.linspace(0.5, 4.0, 12)
+  field = lambda points, stats, direction: (jnp.exp(-jnp.sum(jnp.square(points - 1.0), -1)) * 3.0,
+                                            jnp.full(points.shape, 0.5))
+  out = rendering.render_ray(field, jnp.zeros(3), jnp.asarray([0.3, 0.2, 1.0]), t, images, features, world2cam,
+                             intrinsics, stride)
+  steps = np.diff(np.asarray(t))
+  want = rendering.distortion(out['weights'], t, np.concatenate([steps, steps[-1:]]))
+  np.testing.assert_allclose(out['distortion'], want, rtol=1e-6)
+  assert float(out['distortion']) > 0
+
+
 def test_sample_pdf_closed_forms():
   edges = np.array([0.0, 1.0, 2.0, 4.0], np.float32)
   u = np.asarray(rendering.importance_grid(8))

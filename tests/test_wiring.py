@@ -142,7 +142,7 @@ def test_feature_grad_scale_keeps_the_nerf_loss_off_the_2d_network(root, scale):
 
 def test_total_is_the_weighted_sum_of_its_terms(root):
   weights = {'head.cls_weight': 0.7, 'head.centerness_weight': 1.3, 'head.bbox_weight': 2.0,
-             'nerf.photometric_weight': 0.4, 'nerf.depth_weight': 3.0}
+             'nerf.photometric_weight': 0.4, 'nerf.depth_weight': 3.0, 'nerf.distortion_weight': 0.05}
   config = _tiny(root, 'depth', **weights)
   model = train_lib.create_model(config)
   variables = train_lib.init_variables(config, model)
@@ -151,8 +151,8 @@ def test_total_is_the_weighted_sum_of_its_terms(root):
                                                 mutable=['batch_stats']))(variables, batch)
   terms = objective.compute_losses(outputs, batch, config)
   want = (0.7 * terms['cls'] + 1.3 * terms['centerness'] + 2.0 * terms['bbox'] + 0.4 * terms['photometric']
-          + 3.0 * terms['depth'])
-  assert all(float(terms[k]) > 0 for k in ('cls', 'centerness', 'bbox', 'photometric', 'depth'))
+          + 3.0 * terms['depth'] + 0.05 * terms['distortion'])
+  assert all(float(terms[k]) > 0 for k in ('cls', 'centerness', 'bbox', 'photometric', 'depth', 'distortion'))
   np.testing.assert_allclose(float(terms['total']), float(want), rtol=1e-6)
 
 

@@ -293,7 +293,8 @@ class NeRFDet(nn.Module):
       if use_depth:
         valid = valid & (rays['depth'] > 0)
       result = dict(rgb=out['rgb'], depth=out['depth'], valid=valid, target_rgb=rays['rgb'],
-                    target_depth=rays['depth'], opacity=out['opacity'], view=rays['view'], pixels=rays['pixels'])
+                    target_depth=rays['depth'], opacity=out['opacity'], view=rays['view'], pixels=rays['pixels'],
+                    distortion=out['distortion'])
       if fine_u is not None:
         result['coarse_rgb'] = out['coarse_rgb']
       return result
