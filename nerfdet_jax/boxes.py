@@ -1,14 +1,19 @@
-"""Axis-aligned 3D boxes: encodings, IoU, class-aware NMS and the head's inference decoding.
+"""3D boxes: encodings, IoU (axis-aligned and oriented), class-aware NMS and the head's inference decoding.
 
-Boxes are `(cx, cy, cz, dx, dy, dz)` centre + size in world metres (ScanNet axis-aligned frame, z up) unless a name
-says corners, `(x0, y0, z0, x1, y1, z1)` min / max. Functions read the first 6 columns of `[..., 6+]` inputs and
-carry any further columns (a later yaw) through unchanged where they return boxes, so a 7th column can join
-without a rewrite; the IoU here ignores it (axis-aligned).
+Boxes are `(cx, cy, cz, dx, dy, dz)` centre + size in world metres (z up) unless a name says corners,
+`(x0, y0, z0, x1, y1, z1)` min / max. Axis-aligned functions read the first 6 columns of `[..., 6+]` inputs and
+carry any further columns through unchanged where they return boxes.
+
+Oriented boxes are `(cx, cy, cz, dx, dy, dz, yaw)`: the gravity centre, the sizes along the box's own axes, and the
+yaw in radians about +z, counter-clockwise seen from above, 0 when the box's dx axis is the world +x axis: the box's
+own x axis is (cos yaw, sin yaw, 0). This is the convention of mmdetection3d's depth boxes from version 1.0 on
+(`DepthInstance3DBoxes`; the 0.x versions, on which the original is built, turned the other way: their yaw is minus
+this one). With yaw 0 every oriented function gives the axis-aligned one's value.
 
 All functions are pure jnp and jittable; sizes such as `max_outputs` and `nms_pre` are static Python ints.
 """
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -98,8 +103,17 @@ def nms(boxes: Array, scores: Array, labels: Array, iou_threshold: float | Array
 def _greedy_nms(corners: Array, scores: Array, labels: Array, iou_threshold: float | Array, max_outputs: int,
                 candidates: Array | None) -> tuple[Array, Array]:
   """`nms` on min / max corner boxes [N, 6]; decoding calls it directly to skip a corner round trip."""
-  num_boxes = corners.shape[0]
-  corners, scores, labels = jnp.asarray(corners), jnp.asarray(scores), jnp.asarray(labels)
+  corners = jnp.asarray(corners)
+  return _greedy_nms_with(lambda best: _corner_iou(corners[best], corners), scores, labels, iou_threshold,
+                          max_outputs, candidates)
+
+
+def _greedy_nms_with(iou_with: Callable[[Array], Array], scores: Array, labels: Array,
+                     iou_threshold: float | Array, max_outputs: int, candidates: Array | None
+                     ) -> tuple[Array, Array]:
+  """The greedy loop of `nms`; iou_with(best index) -> [N] IoU of that box with every box."""
+  num_boxes = scores.shape[0]
+  scores, labels = jnp.asarray(scores), jnp.asarray(labels)
   # Rank 0 = best; the stable sort of -score gives lower indices first among equal scores.
   order = jnp.argsort(-scores, stable=True)
   rank = jnp.zeros((num_boxes,), jnp.int32).at[order].set(jnp.arange(num_boxes, dtype=jnp.int32))
@@ -113,7 +127,7 @@ def _greedy_nms(corners: Array, scores: Array, labels: Array, iou_threshold: flo
   def body(state):
     slot, remaining, indices = state
     best = jnp.argmin(jnp.where(remaining, rank, num_boxes)).astype(jnp.int32)
-    iou = _corner_iou(corners[best], corners)
+    iou = iou_with(best)
     suppressed = (iou > iou_threshold) & (labels == labels[best])
     # The kept box leaves explicitly: a zero-volume box has IoU 0 with itself.
     remaining = remaining & ~suppressed & (jnp.arange(num_boxes) != best)
@@ -187,3 +201,141 @@ def decode_detections(cls_logits: Sequence[Array], ctr_logits: Sequence[Array], 
       'labels': jnp.where(keep_valid, labels[keep], 0),
       'valid': keep_valid,
   }
+
+
+# ------------------------------------------------------------------ oriented boxes
+
+# A corner lies inside a rectangle when it is at most this far (metres x metres, a cross product) outside an edge:
+# corners on the boundary (identical or touching boxes) count as inside.
+_INSIDE_EPS = 1e-9
+
+
+def rotate_z(vectors: Array, yaw: Array) -> Array:
+  """Rotates [..., 2+] vectors counter-clockwise by yaw [...] about +z (x, y only; further columns kept)."""
+  c, s = jnp.cos(yaw), jnp.sin(yaw)
+  x, y = vectors[..., 0], vectors[..., 1]
+  return jnp.concatenate([jnp.stack([c * x - s * y, s * x + c * y], axis=-1), vectors[..., 2:]], axis=-1)
+
+
+def bev_corners(boxes: Array) -> Array:
+  """The bird's-eye rectangle of oriented boxes: [..., 7] -> [..., 4, 2] corners, counter-clockwise."""
+  half = boxes[..., 3:5] / 2
+  signs = jnp.asarray([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], boxes.dtype)
+  local = signs * half[..., None, :]
+  return boxes[..., None, 0:2] + rotate_z(local, boxes[..., 6:7])
+
+
+def _cross(a: Array, b: Array) -> Array:
+  return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _inside(points: Array, polygon: Array) -> Array:
+  """[..., P, 2] points inside the convex counter-clockwise [..., 4, 2] polygon (boundary included) -> [..., P]."""
+  edges = jnp.roll(polygon, -1, axis=-2) - polygon                                  # [..., 4, 2]
+  offsets = points[..., :, None, :] - polygon[..., None, :, :]                      # [..., P, 4, 2]
+  return jnp.all(_cross(edges[..., None, :, :], offsets) >= -_INSIDE_EPS, axis=-1)
+
+
+def convex_intersection_area(a: Array, b: Array) -> Array:
+  """Area of the intersection of two convex quadrilaterals (counter-clockwise corners), differentiable.
+
+  The intersection polygon's vertices are among the corners of each inside the other and the crossings of their
+  edges (4 + 4 + 16 candidates, a fixed size, so the function is jittable and vmappable); the valid candidates are
+  ordered by angle about their mean (the order carries no gradient) and the shoelace formula gives the area.
+  Duplicated vertices (shared corners, touching edges) add zero-length edges and change nothing.
+
+  Args:
+    a, b: broadcastable [..., 4, 2] corners (e.g. `bev_corners`).
+
+  Returns:
+    [...] area >= 0 (0 for disjoint or touching rectangles).
+  """
+  a, b = jnp.broadcast_arrays(a, b)
+  a_in_b = _inside(a, b)
+  b_in_a = _inside(b, a)
+  # Edge crossings: a_i + t (a_{i+1} - a_i) = b_j + u (b_{j+1} - b_j), t, u in [0, 1].
+  da = (jnp.roll(a, -1, axis=-2) - a)[..., :, None, :]                              # [..., 4, 1, 2]
+  db = (jnp.roll(b, -1, axis=-2) - b)[..., None, :, :]                              # [..., 1, 4, 2]
+  gap = b[..., None, :, :] - a[..., :, None, :]                                    # [..., 4, 4, 2]
+  den = _cross(da, db)
+  parallel = jnp.abs(den) < 1e-12
+  safe = jnp.where(parallel, 1.0, den)
+  t = _cross(gap, db) / safe
+  u = _cross(gap, da) / safe
+  crossing = ~parallel & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+  crossings = a[..., :, None, :] + t[..., None] * da                                 # [..., 4, 4, 2]
+  batch = a.shape[:-2]
+  points = jnp.concatenate([a, b, jnp.reshape(crossings, batch + (16, 2))], axis=-2)  # [..., 24, 2]
+  mask = jnp.concatenate([a_in_b, b_in_a, jnp.reshape(crossing, batch + (16,))], axis=-1)
+  count = jnp.sum(mask, axis=-1, keepdims=True)
+  centre = jnp.sum(jnp.where(mask[..., None], points, 0.0), axis=-2) / jnp.maximum(count, 1)
+  rel = jax.lax.stop_gradient(points - centre[..., None, :])
+  angle = jnp.where(mask, jnp.arctan2(rel[..., 1], rel[..., 0]), jnp.inf)
+  order = jnp.argsort(angle, axis=-1)
+  ordered = jnp.take_along_axis(points, order[..., None], axis=-2)
+  ordered_mask = jnp.take_along_axis(mask, order, axis=-1)
+  # Unused slots repeat the first vertex: their edges have zero length and the polygon stays closed.
+  ordered = jnp.where(ordered_mask[..., None], ordered, ordered[..., :1, :])
+  area = 0.5 * jnp.sum(_cross(ordered, jnp.roll(ordered, -1, axis=-2)), axis=-1)
+  return jnp.where(count[..., 0] >= 3, jnp.maximum(area, 0.0), 0.0)
+
+
+def _z_overlap(a: Array, b: Array) -> Array:
+  low = jnp.maximum(a[..., 2] - a[..., 5] / 2, b[..., 2] - b[..., 5] / 2)
+  high = jnp.minimum(a[..., 2] + a[..., 5] / 2, b[..., 2] + b[..., 5] / 2)
+  return jnp.maximum(high - low, 0.0)
+
+
+def oriented_iou_aligned(a: Array, b: Array, bev: bool = False) -> Array:
+  """Element-wise IoU of oriented boxes: bird's-eye intersection area x z overlap / union volume.
+
+  Args:
+    a, b: broadcastable [..., 7] (cx, cy, cz, dx, dy, dz, yaw), gravity centres, metres and radians.
+    bev: the bird's-eye IoU (areas only: what mmdetection3d's rotated NMS uses) instead of the 3D one.
+
+  Returns:
+    [...] IoU = overlap / max(union, 1e-6); differentiable in both boxes (touching boxes: 0).
+  """
+  area = convex_intersection_area(bev_corners(a), bev_corners(b))
+  if bev:
+    union = a[..., 3] * a[..., 4] + b[..., 3] * b[..., 4] - area
+    return area / jnp.maximum(union, IOU_EPS)
+  overlap = area * _z_overlap(a, b)
+  union = jnp.prod(a[..., 3:6], axis=-1) + jnp.prod(b[..., 3:6], axis=-1) - overlap
+  return overlap / jnp.maximum(union, IOU_EPS)
+
+
+def oriented_iou(a: Array, b: Array, bev: bool = False) -> Array:
+  """Pairwise oriented IoU: a [N, 7], b [M, 7] -> [N, M] (see `oriented_iou_aligned`)."""
+  return oriented_iou_aligned(a[:, None, :], b[None, :, :], bev)
+
+
+def oriented_nms(boxes: Array, scores: Array, labels: Array, iou_threshold: float | Array, max_outputs: int,
+                 candidates: Array | None = None, bev: bool = True) -> tuple[Array, Array]:
+  """`nms` for oriented boxes [N, 7]: greedy and class-aware, suppressing when the oriented IoU > threshold.
+
+  `bev=True` (the default) suppresses by the bird's-eye IoU, as mmdetection3d's rotated NMS
+  (`box3d_multiclass_nms` with `use_rotate_nms`); False by the 3D IoU. Same cost, order and outputs as `nms`
+  (each step computes one box's IoU with all N).
+  """
+  boxes = jnp.asarray(boxes, jnp.float32)
+  return _greedy_nms_with(lambda best: oriented_iou_aligned(boxes[best], boxes, bev), scores, labels,
+                          iou_threshold, max_outputs, candidates)
+
+
+def decode_oriented(points: Array, predictions: Array) -> Array:
+  """Face distances in the box's own frame + yaw at locations -> oriented boxes (the original's oriented
+  `_bbox_pred_to_bbox`, in this module's yaw convention).
+
+  Args:
+    points: [N, 3] world metres.
+    predictions: [N, 7] (dx_min, dx_max, dy_min, dy_max, dz_min, dz_max, yaw): distances from the point to the
+      faces of its box along the box's own axes, metres, and the box's yaw.
+
+  Returns:
+    [N, 7] (cx, cy, cz, dx, dy, dz, yaw): centre = point + R(yaw) ((d+ - d-) / 2), sizes d- + d+.
+  """
+  low, high = predictions[..., 0:6:2], predictions[..., 1:6:2]
+  yaw = predictions[..., 6]
+  centre = points + rotate_z((high - low) / 2, yaw)
+  return jnp.concatenate([centre, low + high, yaw[..., None]], axis=-1)

@@ -4,15 +4,18 @@ Detection follows the original's protocol (mmdetection3d `indoor_eval`, docs/con
 all-point ("area") AP at IoU thresholds 0.25 and 0.5 with a strict `IoU > threshold`, greedy matching without
 fallback, and the result keys mmdetection3d users already parse (`chair_AP_0.25`, `mAP_0.50`, ...).
 
-Boxes are `(cx, cy, cz, dx, dy, dz)` centre + size in world metres, axis-aligned; an optional 7th yaw column is
-accepted only when it is zero (rotated IoU is not implemented yet). Labels are 0-based indices into `class_names`.
-Everything here is computed in float64 and returns Python floats.
+Boxes are `(cx, cy, cz, dx, dy, dz)` centre + size in world metres, axis-aligned, or `(..., yaw)` oriented (the
+yaw convention of `nerfdet_jax.boxes`). Labels are 0-based indices into `class_names`. Everything here is computed
+in float64 and returns Python floats, except the IoU of oriented boxes: `boxes.oriented_iou` in float32, as
+mmdetection3d's.
 """
 
 from collections.abc import Mapping, Sequence
 
+import jax.numpy as jnp
 import numpy as np
 
+from nerfdet_jax import boxes as boxes_lib
 from nerfdet_jax.config_defaults import SCANNET_CLASSES
 
 # mmdetection3d clamps the IoU union to this, so boxes of zero volume get IoU 0 instead of 0 / 0.
@@ -27,7 +30,11 @@ SSIM_K2 = 0.03
 
 
 def _box_iou_3d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
-  """Axis-aligned 3D IoU. boxes_a: [N, 6], boxes_b: [M, 6] centre + size -> [N, M] float64."""
+  """3D IoU. boxes_a: [N, 6 or 7], boxes_b: [M, 6 or 7] centre + size (+ yaw) -> [N, M] float64; axis-aligned in
+  float64 when every yaw is 0 (or absent), else the oriented IoU (bird's-eye polygon intersection x z overlap)."""
+  if np.any(boxes_a[:, 6:7] != 0) or np.any(boxes_b[:, 6:7] != 0):
+    return np.asarray(boxes_lib.oriented_iou(jnp.asarray(boxes_a, jnp.float32), jnp.asarray(boxes_b, jnp.float32)),
+                      np.float64)
   lo_a = boxes_a[:, None, :3] - boxes_a[:, None, 3:6] / 2
   hi_a = boxes_a[:, None, :3] + boxes_a[:, None, 3:6] / 2
   lo_b = boxes_b[None, :, :3] - boxes_b[None, :, 3:6] / 2
@@ -40,21 +47,19 @@ def _box_iou_3d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
 
 
 def _parse_boxes(boxes, what: str) -> np.ndarray:
-  """[K, 6] or [K, 7] (zero yaw) array-like -> [K, 6] float64, with a clear error for anything else."""
+  """[K, 6] or [K, 7] (+ yaw) array-like -> [K, 7] float64 (yaw 0 added), with a clear error for anything else."""
   boxes = np.asarray(boxes, dtype=np.float64)
   if boxes.size == 0:
-    return np.zeros((0, 6))
+    return np.zeros((0, 7))
   if boxes.ndim != 2 or boxes.shape[1] not in (6, 7):
     raise ValueError(f'{what}: expected boxes of shape [K, 6] (centre, size) or [K, 7] (+ yaw), got {boxes.shape}.')
   if not np.all(np.isfinite(boxes)):
     raise ValueError(f'{what}: boxes contain NaN or inf; drop or fix those boxes before evaluation.')
-  if boxes.shape[1] == 7 and np.any(boxes[:, 6] != 0):
-    raise NotImplementedError(
-        f'{what}: boxes with a non-zero yaw (7th column) need rotated IoU, which is not implemented yet; '
-        'evaluate axis-aligned boxes (yaw 0 or 6 columns).')
   if np.any(boxes[:, 3:6] < 0):
     raise ValueError(f'{what}: box sizes (columns 3-5) must be >= 0.')
-  return boxes[:, :6]
+  if boxes.shape[1] == 6:
+    boxes = np.concatenate([boxes, np.zeros((boxes.shape[0], 1))], axis=1)
+  return boxes
 
 
 def _parse_labels(labels, count: int, num_classes: int, what: str) -> np.ndarray:
@@ -147,12 +152,13 @@ def indoor_map(predictions: Sequence[Mapping], ground_truths: Sequence[Mapping],
   so logs line up from one evaluation to the next) and are left out of mAP / mAR, which are unweighted means over
   the classes that have ground truth (NaN if none has). mmdetection3d leaves out classes with neither ground truth
   nor detections and gives NaN (which poisons its mAP) for classes with detections but no ground truth; wherever its
-  mAP is finite, ours equals it. IoU is axis-aligned 3D IoU in float64 (mmdetection3d: float32).
+  mAP is finite, ours equals it. IoU is axis-aligned 3D IoU in float64 (mmdetection3d: float32) when every yaw is 0,
+  else the oriented 3D IoU (`boxes.oriented_iou`, float32), as mmdetection3d's depth boxes.
 
   Args:
-    predictions: one dict per scene: boxes [K, 6] (centre, size; world metres; or [K, 7] with yaw 0), scores [K],
+    predictions: one dict per scene: boxes [K, 6] (centre, size; world metres) or [K, 7] (+ yaw), scores [K],
       labels [K] int in [0, len(class_names)).
-    ground_truths: one dict per scene, in the same order: boxes [G, 6] (or [G, 7], yaw 0), labels [G]. No padding:
+    ground_truths: one dict per scene, in the same order: boxes [G, 6] or [G, 7], labels [G]. No padding:
       drop rows whose box_mask is False first.
     iou_thresholds: IoU thresholds, e.g. (0.25, 0.5).
     class_names: names in label order (default: the 18 ScanNet classes).

@@ -17,12 +17,14 @@ def _box(cx, cy=0.0, cz=0.0, dx=1.0, dy=1.0, dz=1.0):
 
 
 def _pred(boxes, scores, labels):
-  return dict(boxes=np.asarray(boxes, np.float64).reshape(-1, 6), scores=np.asarray(scores, np.float64),
+  boxes = np.asarray(boxes, np.float64)
+  return dict(boxes=boxes.reshape(-1, boxes.shape[-1] if boxes.size else 6), scores=np.asarray(scores, np.float64),
               labels=np.asarray(labels, np.int64))
 
 
 def _gt(boxes, labels):
-  return dict(boxes=np.asarray(boxes, np.float64).reshape(-1, 6), labels=np.asarray(labels, np.int64))
+  boxes = np.asarray(boxes, np.float64)
+  return dict(boxes=boxes.reshape(-1, boxes.shape[-1] if boxes.size else 6), labels=np.asarray(labels, np.int64))
 
 
 def _eval(preds, gts, **kwargs):
@@ -142,14 +144,30 @@ def test_default_classes_keys_and_yaw_column():
   assert len(res) == 2 * (2 * len(SCANNET_CLASSES) + 2)
   assert res['chair_AP_0.25'] == 1.0 and res['mAP_0.50'] == 1.0 and math.isnan(res['cabinet_AP_0.25'])
   assert list(res)[:len(SCANNET_CLASSES) + 1] == [f'{n}_AP_0.25' for n in SCANNET_CLASSES] + ['mAP_0.25']
-  # A zero yaw column is accepted and changes nothing; a non-zero yaw is refused.
+  # A zero yaw column is accepted and changes nothing.
   with_yaw = [dict(preds[0], boxes=np.concatenate([preds[0]['boxes'], np.zeros((1, 1))], axis=1))]
   yaw_res = metrics.indoor_map(with_yaw, gts)
   assert list(yaw_res) == list(res)
   np.testing.assert_array_equal(list(yaw_res.values()), list(res.values()))
-  with_yaw[0]['boxes'][0, 6] = 0.3
-  with pytest.raises(NotImplementedError, match='yaw'):
-    metrics.indoor_map(with_yaw, gts)
+
+
+def test_oriented_boxes_hand_made():
+  names = ('a', 'b', 'c')
+  # GT 0: 3 x 1 m at yaw 0.4. The same box turned by 90 degrees with its sizes swapped is the same box: a match
+  # at both thresholds. GT 1 (class b): 3 x 1 m at yaw 0; a detection of the same centre and sizes turned by 90
+  # degrees overlaps it by 1 x 1 m: IoU 1 / 5 = 0.2, a false positive (an axis-aligned evaluator ignoring the yaw
+  # would call it a hit). GT 2 (class c): a 2 m cube; the same cube turned 45 degrees: IoU (8 (sqrt 2 - 1)) /
+  # (8 - 8 (sqrt 2 - 1)) = 0.707: a hit at 0.25 and 0.5.
+  gt_boxes = np.array([[0, 0, 0.5, 3, 1, 1, 0.4], [5, 5, 0.5, 3, 1, 1, 0.0], [-5, 5, 1, 2, 2, 2, 0.0]])
+  gts = [_gt(gt_boxes, [0, 1, 2])]
+  pred_boxes = np.array([[0, 0, 0.5, 1, 3, 1, 0.4 + np.pi / 2], [5, 5, 0.5, 3, 1, 1, np.pi / 2],
+                         [-5, 5, 1, 2, 2, 2, np.pi / 4]])
+  res = metrics.indoor_map([_pred(pred_boxes, [0.9, 0.8, 0.7], [0, 1, 2])], gts, class_names=names)
+  assert res['a_AP_0.25'] == pytest.approx(1.0) and res['a_AP_0.50'] == pytest.approx(1.0)
+  assert res['b_AP_0.25'] == 0.0 and res['b_rec_0.25'] == 0.0
+  assert res['c_AP_0.50'] == pytest.approx(1.0)
+  # The oriented IoU the metric used for the class-b pair.
+  assert metrics._box_iou_3d(pred_boxes[1:2], gt_boxes[1:2])[0, 0] == pytest.approx(0.2, abs=1e-6)
 
 
 def test_user_errors_are_clear():
