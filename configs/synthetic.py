@@ -84,7 +84,17 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.eval.nvs_novel_views = 4            # the 'nearest' protocol on 40-frame rooms: 4 novel views x 20 sources
   c.eval.nvs_nearest_sources = 20
 
-  return apply_variants(c, arg, 'configs/synthetic.py', {'tiny': _tiny})
+  return apply_variants(c, arg, 'configs/synthetic.py', {'tiny': _tiny, 'oriented': _oriented})
+
+
+def _oriented(c: ml_collections.ConfigDict) -> None:
+  """Rooms whose furniture is turned by any yaw, and the oriented head (boxes with yaw, rotated IoU loss and NMS,
+  the mAP with the oriented IoU). Combine with `baseline` for the same detector without the NeRF branch."""
+  d = c.data
+  d.synthetic.oriented = True
+  # Its own rooms folder: the generator settings differ from the axis-aligned rooms'.
+  d.root = os.path.join(os.path.dirname(d.root), os.path.basename(d.root) + '_oriented')
+  c.head.oriented = True
 
 
 def _tiny(c: ml_collections.ConfigDict) -> None:

@@ -158,7 +158,7 @@ def decode_distances(points: Array, distances: Array) -> Array:
 
 def decode_detections(cls_logits: Sequence[Array], ctr_logits: Sequence[Array], distances: Sequence[Array],
                       points: Sequence[Array], valid: Sequence[Array], *, nms_pre: int, score_thr: float,
-                      iou_thr: float, max_outputs: int) -> dict[str, Array]:
+                      iou_thr: float, max_outputs: int, oriented: bool = False) -> dict[str, Array]:
   """Head outputs of ONE scene -> final detections (the original's `_get_bboxes_single` + `_nms`).
 
   Per level: scores = sigmoid(cls) * sigmoid(ctr) * valid; the `nms_pre` locations with the highest max class score
@@ -175,9 +175,11 @@ def decode_detections(cls_logits: Sequence[Array], ctr_logits: Sequence[Array], 
     score_thr: detections need score > score_thr.
     iou_thr: NMS IoU threshold (suppress when IoU > iou_thr).
     max_outputs: static int, output slots.
+    oriented: distances [N_l, 7] in the box's frame + yaw (`decode_oriented`), suppression by the bird's-eye
+      oriented IoU (`oriented_nms`), boxes [M, 7] out.
 
   Returns:
-    dict with boxes [M, 6] centre + size world metres, scores [M], labels [M] int32 and valid [M] bool, M =
+    dict with boxes [M, 6] (oriented: [M, 7]) centre + size world metres, scores [M], labels [M] int32 and valid [M] bool, M =
     max_outputs, sorted by descending score; invalid slots have score 0, label 0 and a zero box.
   """
   level_boxes, level_scores = [], []
@@ -187,14 +189,21 @@ def decode_detections(cls_logits: Sequence[Array], ctr_logits: Sequence[Array], 
     if 0 < nms_pre < scores.shape[0]:
       _, keep = jax.lax.top_k(jnp.max(scores, axis=1), nms_pre)
       scores, dist, pts = scores[keep], dist[keep], pts[keep]
-    level_boxes.append(decode_distances(pts.astype(jnp.float32), dist.astype(jnp.float32)))
+    if oriented:
+      level_boxes.append(decode_oriented(pts.astype(jnp.float32), dist.astype(jnp.float32)[:, :7]))
+    else:
+      level_boxes.append(decode_distances(pts.astype(jnp.float32), dist.astype(jnp.float32)[:, :6]))
     level_scores.append(scores)
-  corners = jnp.concatenate(level_boxes, axis=0)
+  decoded = jnp.concatenate(level_boxes, axis=0)
   class_scores = jnp.concatenate(level_scores, axis=0)
   labels = jnp.argmax(class_scores, axis=1).astype(jnp.int32)
   scores = jnp.max(class_scores, axis=1)
-  keep, keep_valid = _greedy_nms(corners, scores, labels, iou_thr, max_outputs, scores > score_thr)
-  boxes = corners_to_center_size(corners)
+  if oriented:
+    keep, keep_valid = oriented_nms(decoded, scores, labels, iou_thr, max_outputs, scores > score_thr, bev=True)
+    boxes = decoded
+  else:
+    keep, keep_valid = _greedy_nms(decoded, scores, labels, iou_thr, max_outputs, scores > score_thr)
+    boxes = corners_to_center_size(decoded)
   return {
       'boxes': jnp.where(keep_valid[:, None], boxes[keep], 0.0),
       'scores': jnp.where(keep_valid, scores[keep], 0.0),

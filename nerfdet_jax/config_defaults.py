@@ -55,6 +55,7 @@ def base_config() -> ml_collections.ConfigDict:
   d.synthetic.min_objects = 3
   d.synthetic.max_objects = 10
   d.synthetic.seed = 0
+  d.synthetic.oriented = False          # turn every object by a yaw (boxes then carry it): the `:oriented` rooms
 
   # ------------------------------------------------------------------ model
   c.model = m = ml_collections.ConfigDict()
@@ -159,7 +160,10 @@ def base_config() -> ml_collections.ConfigDict:
   h.bbox_weight = 1.0
   h.nms_pre = 1000                      # top locations per level before NMS
   h.score_thr = 0.01
-  h.iou_thr = 0.25                      # class-aware axis-aligned NMS
+  h.iou_thr = 0.25                      # class-aware NMS: axis-aligned 3D IoU, or bird's-eye IoU when oriented
+  h.oriented = False                    # oriented boxes (yaw): the original's SunRgbdImVoxelHeadV2 (7 regression
+                                        # outputs, targets in the box's frame, rotated IoU loss, rotated NMS);
+                                        # the batch's boxes then carry their yaw ([S, B, 7])
   h.max_outputs = 1000                  # fixed-size NMS output (valid mask marks the real ones)
 
   # ------------------------------------------------------------------ optimiser

@@ -57,9 +57,10 @@ def detect_scene(outputs: dict, origin: jax.Array, config: ml_collections.Config
   return boxes_lib.decode_detections(
       [c.reshape(-1, c.shape[-1]).astype(jnp.float32) for c in outputs['cls']],
       [c.reshape(-1).astype(jnp.float32) for c in outputs['ctr']],
-      [r.reshape(-1, 6).astype(jnp.float32) for r in outputs['reg']],
+      [r.reshape(-1, r.shape[-1]).astype(jnp.float32) for r in outputs['reg']],
       [p.reshape(-1, 3) for p in geometry.level_points], geometry.level_valid,
-      nms_pre=h.nms_pre, score_thr=h.score_thr, iou_thr=h.iou_thr, max_outputs=h.max_outputs)
+      nms_pre=h.nms_pre, score_thr=h.score_thr, iou_thr=h.iou_thr, max_outputs=h.max_outputs,
+      oriented=bool(h.oriented))
 
 
 def make_predict_fn(config: ml_collections.ConfigDict, model, mesh):

@@ -72,9 +72,15 @@ def axis_aligned_iou_loss(pred: Array, target: Array) -> Array:
   return 1.0 - boxes_lib.axis_aligned_iou_corners(pred.astype(jnp.float32), target.astype(jnp.float32))
 
 
+def oriented_iou_loss(pred: Array, target: Array) -> Array:
+  """1 - IoU of paired oriented boxes [N, 7] (centre, size, yaw): the original's rotated `IoU3DLoss`, with the
+  3D IoU of `boxes.oriented_iou_aligned` (differentiable in the predicted box, yaw included). Returns [N]."""
+  return 1.0 - boxes_lib.oriented_iou_aligned(pred.astype(jnp.float32), target.astype(jnp.float32))
+
+
 def detection_losses(cls_logits: Array, ctr_logits: Array, distances: Array, points: Array,
                      targets: dict[str, Array], valid: Array, *, alpha: float = 0.25, gamma: float = 2.0,
-                     axis_name: str | None = None) -> dict[str, Array]:
+                     axis_name: str | None = None, oriented: bool = False) -> dict[str, Array]:
   """The head's three losses for ONE scene (the original's `_loss_single`), all levels concatenated.
 
   positives = (label >= 0) & valid; n_pos = max(mean over devices of the positive count, 1).
@@ -94,6 +100,8 @@ def detection_losses(cls_logits: Array, ctr_logits: Array, distances: Array, poi
     valid: [N] bool, locations seen by the cameras.
     alpha, gamma: focal parameters.
     axis_name: mesh axis to average the positive count over (call inside shard_map); None = this scene only.
+    oriented: distances [N, 7] in the box's frame + yaw (`boxes.decode_oriented`), box targets [N, 7], and the
+      oriented IoU in the bbox term.
 
   Returns:
     dict of scalars: cls, centerness, bbox, n_pos (the normaliser used, float32, no gradient).
@@ -112,8 +120,13 @@ def detection_losses(cls_logits: Array, ctr_logits: Array, distances: Array, poi
   ctr_target = jnp.where(positive, targets['centerness'].astype(jnp.float32), 0.0)
   ctr = jnp.sum(jnp.where(positive, centerness_loss(ctr_logits, ctr_target), 0.0)) / n_pos
 
-  pred_corners = boxes_lib.decode_distances(points.astype(jnp.float32), distances.astype(jnp.float32)[:, :6])
-  iou_loss = axis_aligned_iou_loss(pred_corners, targets['box_targets'])
+  if oriented:
+    pred_boxes = boxes_lib.decode_oriented(points.astype(jnp.float32), distances.astype(jnp.float32)[:, :7])
+    # Background rows hold zero boxes: their IoU is never used, but keep it finite.
+    iou_loss = oriented_iou_loss(pred_boxes, targets['box_targets'])
+  else:
+    pred_corners = boxes_lib.decode_distances(points.astype(jnp.float32), distances.astype(jnp.float32)[:, :6])
+    iou_loss = axis_aligned_iou_loss(pred_corners, targets['box_targets'])
   bbox = jnp.sum(jnp.where(positive, ctr_target * iou_loss, 0.0)) / jnp.maximum(jnp.sum(ctr_target), 1e-6)
   return {'cls': cls, 'centerness': ctr, 'bbox': bbox, 'n_pos': n_pos}
 

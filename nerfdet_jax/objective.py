@@ -16,12 +16,13 @@ from nerfdet_jax import targets
 
 
 def flatten_levels(outputs: dict) -> tuple[jax.Array, jax.Array, jax.Array]:
-  """Head outputs (lists over levels of [S, X, Y, Z, ...]) -> (cls [S, N, K], ctr [S, N], reg [S, N, 6]),
+  """Head outputs (lists over levels of [S, X, Y, Z, ...]) -> (cls [S, N, K], ctr [S, N], reg [S, N, 6 or 7]),
   levels concatenated finest first, each flattened x-major with z fastest (the targets' order)."""
   def cat(items, trailing):
     return jnp.concatenate([x.reshape(x.shape[:1] + (-1,) + trailing) for x in items], axis=1)
   num_classes = outputs['cls'][0].shape[-1]
-  return (cat(outputs['cls'], (num_classes,)), cat(outputs['ctr'], ()), cat(outputs['reg'], (6,)))
+  n_reg = outputs['reg'][0].shape[-1]
+  return (cat(outputs['cls'], (num_classes,)), cat(outputs['ctr'], ()), cat(outputs['reg'], (n_reg,)))
 
 
 class SceneGeometry(NamedTuple):
@@ -136,10 +137,11 @@ def _detection_terms(outputs: dict, batch: dict, config: ml_collections.ConfigDi
   def one_scene(cls_s, ctr_s, reg_s, origin, count, boxes, labels, box_mask):
     geometry = scene_geometry(origin, count, config, n_levels)
     assigned = targets.assign_targets(geometry.level_points, boxes, labels, box_mask, limit=h.limit,
-                                      topk=h.centerness_topk)
+                                      topk=h.centerness_topk, oriented=bool(h.oriented))
     return losses.detection_losses(cls_s.astype(jnp.float32), ctr_s.astype(jnp.float32),
                                    reg_s.astype(jnp.float32), geometry.points, assigned, geometry.valid,
-                                   alpha=h.focal_alpha, gamma=h.focal_gamma, axis_name=axis_name)
+                                   alpha=h.focal_alpha, gamma=h.focal_gamma, axis_name=axis_name,
+                                   oriented=bool(h.oriented))
 
   det = jax.vmap(one_scene)(cls_logits, ctr_logits, distances, batch['origin'], outputs['count'], batch['boxes'],
                             batch['labels'], batch['box_mask'])

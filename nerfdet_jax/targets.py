@@ -104,7 +104,7 @@ def _centerness(lows: Sequence[Array], highs: Sequence[Array]) -> Array:
 
 
 def assign_targets(points: Sequence[Array], boxes: Array, labels: Array, box_mask: Array, *, limit: int = 27,
-                   topk: int = 18) -> dict[str, Array]:
+                   topk: int = 18, oriented: bool = False) -> dict[str, Array]:
   """Head targets of ONE scene (the original's `get_targets`, docs/conventions.md).
 
   1. Face distances of every (location, box) pair; a location is inside a box when all six are > 0.
@@ -117,6 +117,10 @@ def assign_targets(points: Sequence[Array], boxes: Array, labels: Array, box_mas
   4. A location claimed by several boxes takes the smallest-volume one (equal volumes: the lower box index).
   5. Targets from the chosen box: label, centerness of the location in it, and the box's min / max corners.
 
+  `oriented=True` (the original's `SunRgbdImVoxelHeadV2.get_targets`): boxes are [B, 7] with a yaw; the face
+  distances are measured along the box's own axes (the location's offset from the centre turned by -yaw), and the
+  box targets are the boxes themselves (centre, size, yaw). With yaw 0 the distances are the axis-aligned ones.
+
   Padded boxes (box_mask False) are never assigned and never count. Memory: a few [N, B] arrays.
 
   Args:
@@ -126,22 +130,28 @@ def assign_targets(points: Sequence[Array], boxes: Array, labels: Array, box_mas
     box_mask: [B] bool, False for padding.
     limit: the level-choice threshold (27).
     topk: locations kept per box by centerness (18).
+    oriented: boxes with yaw, as above.
 
   Returns:
     dict over the N = sum_l X_l Y_l Z_l locations (levels concatenated, each flattened x-major, z fastest):
       labels [N] int32, -1 = background;
       centerness [N] float32 in (0, 1] at positives, 0 at background;
-      box_targets [N, 6] min / max corners of the assigned box, world metres (zeros at background);
+      box_targets [N, 6] min / max corners of the assigned box, world metres (zeros at background); oriented:
+        [N, 7] the assigned box (centre, size, yaw);
       level_of_box [B] int32, the level each box uses (-1 for padded boxes).
   """
   flat_points = [jnp.reshape(p, (-1, 3)).astype(jnp.float32) for p in points]
   level_sizes = [p.shape[0] for p in flat_points]
   locations = jnp.concatenate(flat_points, axis=0)
   num_points, num_boxes, n_levels = locations.shape[0], boxes.shape[0], len(flat_points)
+  target_width = 7 if oriented else 6
+  if oriented and boxes.shape[-1] < 7:
+    raise errors.ConfigError(f'assign_targets(oriented=True) needs boxes with a yaw column, [B, 7]; got '
+                             f'{tuple(boxes.shape)}: a batch built with head.oriented = True carries them.')
   if num_boxes == 0:
     return {'labels': jnp.full((num_points,), -1, jnp.int32),
             'centerness': jnp.zeros((num_points,), jnp.float32),
-            'box_targets': jnp.zeros((num_points, 6), jnp.float32),
+            'box_targets': jnp.zeros((num_points, target_width), jnp.float32),
             'level_of_box': jnp.zeros((0,), jnp.int32)}
   if num_points < topk + 1:
     raise errors.ConfigError(f'assign_targets needs at least topk + 1 = {topk + 1} locations, got {num_points}; '
@@ -152,8 +162,16 @@ def assign_targets(points: Sequence[Array], boxes: Array, labels: Array, box_mas
 
   # Face distances [N, B] per axis, written as the original (point - centre + size / 2, centre + size / 2 - point)
   # so that locations on a face fall on the same side of 0.
-  lows = [(locations[:, None, a] - center[None, :, a]) + size[None, :, a] / 2 for a in range(3)]
-  highs = [(center[None, :, a] + size[None, :, a] / 2) - locations[:, None, a] for a in range(3)]
+  if oriented:
+    # The offset from the centre in the box's own frame: turned by -yaw about z.
+    offset = [locations[:, None, a] - center[None, :, a] for a in range(3)]
+    cos, sin = jnp.cos(boxes[None, :, 6]), jnp.sin(boxes[None, :, 6])
+    local = [cos * offset[0] + sin * offset[1], cos * offset[1] - sin * offset[0], offset[2]]
+    lows = [local[a] + size[None, :, a] / 2 for a in range(3)]
+    highs = [size[None, :, a] / 2 - local[a] for a in range(3)]
+  else:
+    lows = [(locations[:, None, a] - center[None, :, a]) + size[None, :, a] / 2 for a in range(3)]
+    highs = [(center[None, :, a] + size[None, :, a] / 2) - locations[:, None, a] for a in range(3)]
   inside = (jnp.minimum(jnp.minimum(jnp.minimum(lows[0], highs[0]), jnp.minimum(lows[1], highs[1])),
                         jnp.minimum(lows[2], highs[2])) > 0) & box_mask[None, :]
 
@@ -178,7 +196,7 @@ def assign_targets(points: Sequence[Array], boxes: Array, labels: Array, box_mas
 
   pick = lambda matrix: jnp.take_along_axis(matrix, chosen[:, None], axis=1)[:, 0]
   chosen_centerness = _centerness([pick(d) for d in lows], [pick(d) for d in highs])
-  corners = boxes_lib.center_size_to_corners(boxes)[:, :6]
+  corners = boxes[:, :7] if oriented else boxes_lib.center_size_to_corners(boxes)[:, :6]
   return {
       'labels': jnp.where(assigned, jnp.asarray(labels, jnp.int32)[chosen], -1),
       'centerness': jnp.where(assigned, chosen_centerness, 0.0),

@@ -63,7 +63,7 @@ def example_batch(config: ml_collections.ConfigDict, num_scenes: int = 1, train:
       'target_intrinsics': np.array(intr[:, :n_targets]), 'target_world2cam': np.array(eye[:, :n_targets]),
       'target_depth': np.zeros((num_scenes, n_targets, h, w), np.float32),
       'origin': np.zeros((num_scenes, 3), np.float32),
-      'boxes': np.zeros((num_scenes, d.max_boxes, 6), np.float32),
+      'boxes': np.zeros((num_scenes, d.max_boxes, transforms.box_dim(config)), np.float32),
       'labels': np.zeros((num_scenes, d.max_boxes), np.int32),
       'box_mask': np.zeros((num_scenes, d.max_boxes), bool),
       'scene_valid': np.ones((num_scenes,), bool),

@@ -263,7 +263,9 @@ def test_mismatching_or_foreign_folder_is_an_error(tiny_root, tmp_path):
 def test_surface_distance_by_hand():
   import types
   room = types.SimpleNamespace(room_lo=np.array([-2.0, -2.0, 0.0]), room_hi=np.array([2.0, 2.0, 3.0]),
-                               part_lo=np.array([[0.0, 0.0, 0.0]]), part_hi=np.array([1.0, 1.0, 1.0]))
+                               part_lo=np.array([[0.0, 0.0, 0.0]]), part_hi=np.array([1.0, 1.0, 1.0]),
+                               part_object=np.array([0]), boxes=np.array([[0.5, 0.5, 0.5, 1.0, 1.0, 1.0]]),
+                               object_yaws=lambda: np.zeros(1))
   points = np.array([[-1.0, -1.0, 1.5],    # free: 1 m to the walls at x = -2, y = -2
                      [0.5, 0.5, 1.2],      # free: 0.2 m above the part's top
                      [0.5, 0.5, 0.9],      # inside the part: 0.1 m under its top
@@ -272,3 +274,74 @@ def test_surface_distance_by_hand():
   distance, free = synthetic.surface_distance(room, points)
   np.testing.assert_allclose(distance, [1.0, 0.2, 0.1, 0.5, 1.0], atol=1e-9)
   np.testing.assert_array_equal(free, [True, True, False, True, False])
+  # The unit cube turned by 45 degrees about its centre (an oriented room's object): a point 0.6 m along +x from
+  # the centre is inside, 0.5 - 0.6 / sqrt(2) from the nearest turned face; one 0.8 m along +x is outside, beyond
+  # a turned edge by 0.8 / sqrt(2) - 0.5 in both local axes.
+  room.object_yaws = lambda: np.array([np.pi / 4])
+  distance, free = synthetic.surface_distance(room, np.array([[1.1, 0.5, 0.5], [1.3, 0.5, 0.5]]))
+  np.testing.assert_allclose(distance, [0.5 - 0.6 / np.sqrt(2), np.sqrt(2) * (0.8 / np.sqrt(2) - 0.5)], atol=1e-9)
+  np.testing.assert_array_equal(free, [False, True])
+
+
+def test_oriented_rooms_turn_objects_and_their_boxes_hold_them():
+  """`data.synthetic.oriented`: every object has a yaw (quarter turns at the walls, any angle elsewhere); the
+  surface points each view sees of an object (its depth unprojected) lie inside that object's oriented box, the
+  box's faces are reached (the box is tight), and no two footprints overlap."""
+  from nerfdet_jax import boxes as boxes_lib  # pylint: disable=g-import-not-at-top
+  settings = dict(DEFAULT, render_size=[120, 160], oriented=True)
+  yaws, slack, tight, seen = [], [], [], 0
+  for index in range(3):
+    room = synthetic.generate_room(settings, 'train', index)
+    assert room.yaws is not None and len(room.yaws) == len(room.boxes)
+    yaws.extend(room.yaws)
+    oriented = np.concatenate([room.boxes, np.asarray(room.yaws)[:, None]], 1).astype(np.float32)
+    bev = np.asarray(boxes_lib.oriented_iou(oriented, oriented, bev=True))
+    np.testing.assert_allclose(bev - np.diag(np.diag(bev)), 0.0, atol=1e-6)
+    k = room.intrinsics
+    for pose in room.cam2world[::10]:
+      _, depth, instance = synthetic.render_view(room, pose)
+      rows, cols = np.mgrid[0:120, 0:160]
+      z = depth.ravel()
+      cam = np.stack([(cols.ravel() - k[0, 2]) / k[0, 0] * z, (rows.ravel() - k[1, 2]) / k[1, 1] * z, z], -1)
+      world = cam @ pose[:3, :3].T + pose[:3, 3]
+      for obj, box in enumerate(oriented):
+        points = world[instance.ravel() == obj]
+        if len(points) < 20:
+          continue
+        seen += 1
+        c, s = np.cos(box[6]), np.sin(box[6])
+        offset = points - box[:3]
+        local = np.stack([c * offset[:, 0] + s * offset[:, 1], c * offset[:, 1] - s * offset[:, 0], offset[:, 2]], -1)
+        slack.append(np.max(np.abs(local) - box[3:6] / 2))
+        tight.append(np.max(np.abs(local[:, :2]) / (box[3:5] / 2)))
+  assert seen >= 10
+  assert max(slack) < 0.01, max(slack)                       # every seen point inside its box (1 cm)
+  assert np.median(tight) > 0.95                              # the points reach the box's faces
+  quarter = np.isclose(np.mod(np.asarray(yaws), np.pi / 2), 0, atol=1e-9)
+  assert quarter.any() and (~quarter).sum() >= len(yaws) / 3
+  # The axis-aligned rooms keep their settings (and folders) and have no yaws.
+  assert 'oriented' not in synthetic.generator_settings({'synthetic': dict(DEFAULT)})
+  assert synthetic.generate_room(dict(DEFAULT, render_size=[120, 160]), 'train', 0).yaws is None
+
+
+def test_oriented_surface_distance_follows_the_turned_parts():
+  settings = dict(DEFAULT, render_size=[60, 80], oriented=True)
+  room = synthetic.generate_room(settings, 'train', 1)
+  pose = room.cam2world[0]
+  _, depth, instance = synthetic.render_view(room, pose, render_size=(60, 80),
+                                              intrinsics=synthetic.camera_intrinsics((60, 80)))
+  k = synthetic.camera_intrinsics((60, 80))
+  rows, cols = np.mgrid[0:60, 0:80]
+  on_object = instance.ravel() >= 0
+  z = depth.ravel()[on_object]
+  cam = np.stack([(cols.ravel()[on_object] - k[0, 2]) / k[0, 0] * z, (rows.ravel()[on_object] - k[1, 2]) / k[1, 1] * z,
+                  z], -1)
+  world = cam @ pose[:3, :3].T + pose[:3, 3]
+  assert len(world) > 50
+  distance, _ = synthetic.surface_distance(room, world)
+  assert np.percentile(distance, 99) < 2e-3
+  # 0.3 m in front of those surfaces, towards the camera, is free space at a distance.
+  towards = pose[:3, 3] - world
+  towards /= np.linalg.norm(towards, axis=1, keepdims=True)
+  distance, free = synthetic.surface_distance(room, world + 0.05 * towards)
+  assert np.median(distance) > 0.02 and free.mean() > 0.9

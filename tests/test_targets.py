@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from nerfdet_jax import boxes as boxes_lib
 from nerfdet_jax import targets
 
 N_VOXELS = (40, 40, 16)
@@ -20,7 +21,7 @@ def _points():
   return targets.level_points(ORIGIN, N_VOXELS, VOXEL_SIZE)
 
 
-_assign = jax.jit(targets.assign_targets, static_argnames=('limit', 'topk'))
+_assign = jax.jit(targets.assign_targets, static_argnames=('limit', 'topk', 'oriented'))
 
 
 def test_level_points_layout():
@@ -230,3 +231,96 @@ def test_matches_reference_on_random_scenes():
     result = _run(box_array, labels, limit=limit, topk=topk)
     _check_against_reference(result, _reference_assign(_points(), box_array, labels, limit, topk))
     assert len(set(result['level_of_box'])) == 3 and (result['labels'] >= 0).sum() > topk * num // 2
+
+
+def _rotation_3d_in_axis_z_old(points, angles):
+  """mmdetection3d 0.x `rotation_3d_in_axis(points [B, N, 3], angles [B], axis=2)`, line by line (numpy)."""
+  rot_sin, rot_cos = np.sin(angles), np.cos(angles)
+  ones, zeros = np.ones_like(rot_cos), np.zeros_like(rot_cos)
+  rot_mat_t = np.stack([np.stack([rot_cos, -rot_sin, zeros]), np.stack([rot_sin, rot_cos, zeros]),
+                        np.stack([zeros, zeros, ones])])
+  return np.einsum('aij,jka->aik', points, rot_mat_t)
+
+
+def _reference_assign_oriented(points, box_array, labels, limit=27, topk=18):
+  """The original's `SunRgbdImVoxelHeadV2.get_targets`, line by line in numpy (float32), in its own (0.x) yaw:
+  the caller passes the boxes with their yaw negated."""
+  level_points = [np.asarray(p, np.float32).reshape(-1, 3) for p in points]
+  scales = np.concatenate([np.full(len(p), i) for i, p in enumerate(level_points)])
+  pts = np.concatenate(level_points)
+  n_points, n_boxes = len(pts), len(box_array)
+  volumes = np.broadcast_to((box_array[:, 3] * box_array[:, 4] * box_array[:, 5])[None], (n_points, n_boxes))
+  gt = np.broadcast_to(box_array.astype(np.float32)[None], (n_points, n_boxes, 7))
+  ep = np.broadcast_to(pts[:, None], (n_points, n_boxes, 3))
+  shift = np.stack((ep[..., 0] - gt[..., 0], ep[..., 1] - gt[..., 1], ep[..., 2] - gt[..., 2]), -1)
+  shift = _rotation_3d_in_axis_z_old(shift.transpose(1, 0, 2), -gt[0, :, 6]).transpose(1, 0, 2)
+  centers = gt[..., :3] + shift
+  dists = np.stack([centers[..., 0] - gt[..., 0] + gt[..., 3] / 2, gt[..., 0] + gt[..., 3] / 2 - centers[..., 0],
+                    centers[..., 1] - gt[..., 1] + gt[..., 4] / 2, gt[..., 1] + gt[..., 4] / 2 - centers[..., 1],
+                    centers[..., 2] - gt[..., 2] + gt[..., 5] / 2, gt[..., 2] + gt[..., 5] / 2 - centers[..., 2]],
+                   -1)
+  inside = dists.min(-1) > 0
+  per_scale = np.stack([inside[scales == i].sum(0) for i in range(len(points))])
+  lower = per_scale < limit
+  extra = np.arange(len(points), 0, -1)[:, None]
+  lower_index = np.maximum(np.argmax(lower.astype(int) * extra, axis=0) - 1, 0)
+  best = np.where(np.all(~lower, axis=0), len(points) - 1, lower_index)
+  on_best = best[None, :] == scales[:, None]
+
+  def centerness(d):
+    with np.errstate(invalid='ignore', divide='ignore'):
+      value = (np.minimum(d[..., 0], d[..., 1]) / np.maximum(d[..., 0], d[..., 1])
+               * np.minimum(d[..., 2], d[..., 3]) / np.maximum(d[..., 2], d[..., 3])
+               * np.minimum(d[..., 4], d[..., 5]) / np.maximum(d[..., 4], d[..., 5]))
+      return np.sqrt(value)
+
+  ctr = np.where(inside & on_best, centerness(dists), np.float32(-1))
+  top = -np.sort(-ctr, axis=0)[topk]
+  keep = ctr > top[None]
+  vol = np.where(inside & on_best & keep, volumes, np.float32(1e8))
+  index = vol.argmin(1)
+  assigned = vol.min(1) != 1e8
+  chosen = dists[np.arange(n_points), index]
+  return {'labels': np.where(assigned, labels[index], -1), 'centerness': np.where(assigned, centerness(chosen), 0),
+          'box_targets': np.where(assigned[:, None], gt[np.arange(n_points), index], 0), 'level_of_box': best}
+
+
+def test_oriented_targets_match_the_original_transcription():
+  rng = np.random.default_rng(7)
+  num = 24
+  centres = np.stack([rng.uniform(-3.0, 3.0, num), rng.uniform(-3.0, 3.0, num), rng.uniform(-0.9, 1.7, num)], 1)
+  sizes = np.exp(rng.uniform(np.log(0.2), np.log(3.0), (num, 3)))
+  sizes[-3:] = rng.uniform(3.0, 5.0, (3, 3))
+  yaws = rng.uniform(-np.pi, np.pi, (num, 1))
+  box_array = np.concatenate([centres, sizes, yaws], 1).astype(np.float32)
+  labels = rng.integers(0, 17, num)
+  result = _run(box_array, labels, oriented=True)
+  theirs = _reference_assign_oriented(_points(), box_array * np.float32([1, 1, 1, 1, 1, 1, -1]), labels)
+  theirs['box_targets'][:, 6] *= -1
+  # Locations exactly on a face can fall on either side in float32 (the two orders of the rotation round
+  # differently): compare where both agree the location is assigned, and require that to be nearly everywhere.
+  same = result['labels'] == theirs['labels']
+  assert same.mean() > 0.999 and (result['labels'] >= 0).sum() > 200
+  np.testing.assert_allclose(result['centerness'][same], theirs['centerness'][same], atol=1e-4)
+  np.testing.assert_allclose(result['box_targets'][same], theirs['box_targets'][same], atol=1e-6)
+  np.testing.assert_array_equal(result['level_of_box'], theirs['level_of_box'])
+  assert len(set(result['level_of_box'])) == 3
+
+
+def test_oriented_targets_with_zero_yaw_are_the_axis_aligned_ones():
+  box_array = np.array([CHAIR, BED, WALL, SMALL], np.float32)
+  labels = np.array([2, 1, 5, 0])
+  plain = _run(box_array, labels)
+  turned = _run(np.concatenate([box_array, np.zeros((4, 1), np.float32)], 1), labels, oriented=True)
+  np.testing.assert_array_equal(turned['labels'], plain['labels'])
+  np.testing.assert_allclose(turned['centerness'], plain['centerness'], rtol=2e-6)
+  np.testing.assert_array_equal(turned['level_of_box'], plain['level_of_box'])
+  positive = plain['labels'] >= 0
+  np.testing.assert_allclose(boxes_lib.center_size_to_corners(turned['box_targets'][positive])[:, :6],
+                             plain['box_targets'][positive], atol=1e-6)
+  # A box turned by 90 degrees with its sizes swapped covers the same locations.
+  swapped = box_array.copy()
+  swapped[:, [3, 4]] = box_array[:, [4, 3]]
+  quarter = _run(np.concatenate([swapped, np.full((4, 1), np.pi / 2, np.float32)], 1), labels, oriented=True)
+  np.testing.assert_array_equal(quarter['labels'], plain['labels'])
+  np.testing.assert_allclose(quarter['centerness'], plain['centerness'], atol=1e-5)

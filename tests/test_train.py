@@ -199,3 +199,30 @@ def test_evaluation_folders_and_the_config_hash(tmp_path):
   assert record['source_views'] == config.data.eval_n_images - config.data.eval_target_views == 4
   assert record['checkpoint'] == str(tmp_path / 'checkpoints' / '3') and record['config_sha256'] == (
       ckpt_lib.config_hash(config))
+
+
+def test_oriented_rooms_train_and_evaluate_end_to_end(tmp_path):
+  """`:tiny,oriented`: the generated yaws reach the batch (the prepared dataset's box_yaws), and a short training
+  with an evaluation at the end writes [K, 7] predictions and an mAP computed with the oriented IoU."""
+  import json  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax.data import synthetic  # pylint: disable=import-outside-toplevel
+  config = config_utils.load_config('configs/synthetic.py:tiny,oriented', {
+      'data.root': str(tmp_path / 'rooms'), 'data.data_dir': str(tmp_path / 'tfds'), 'train.num_steps': 2,
+      'train.eval_every_epochs': 1, 'train.eval_max_scenes': 2, 'head.score_thr': 0.0})
+  builders.ensure_prepared(config.data, progress=False)
+  loader = pipeline.make_loader(config, 'validation', train=False, batch_size=1, process_index=0, process_count=1)
+  batch = next(iter(loader))
+  room = synthetic.generate_room(synthetic.generator_settings(config.data), 'val', 0)
+  got = batch['boxes'][0][batch['box_mask'][0]]
+  assert batch['scene_id'][0] == room.scene_id and got.shape[1] == 7
+  want = np.concatenate([room.boxes, np.asarray(room.yaws)[:, None]], 1)
+  np.testing.assert_allclose(got, want[np.isin(room.nyu40_ids, config.data.nyu40_ids)], atol=1e-5)
+  assert np.any(np.abs(got[:, 6]) > 1e-3)
+  loader.close()
+  train_lib.train_and_evaluate(config, str(tmp_path / 'run'))
+  results = json.load(open(tmp_path / 'run' / 'eval' / '2' / 'results.json'))
+  assert 0.0 <= results['mAP_0.25'] <= 1.0
+  # With no score threshold, two steps already give boxes: every one with its yaw.
+  predictions = json.load(open(tmp_path / 'run' / 'eval' / '2' / 'predictions.json'))
+  boxes = [np.asarray(p['boxes']) for p in predictions]
+  assert len(boxes) == 2 and all(b.ndim == 2 and b.shape[1] == 7 and len(b) for b in boxes)

@@ -253,6 +253,88 @@ def test_perfect_head_outputs_score_map_one_on_every_level(root):
   assert results['mAP_0.25'] == pytest.approx(1.0) and results['mAP_0.50'] == pytest.approx(1.0)
 
 
+def _perfect_oriented_outputs(config, origin, boxes, labels, box_mask):
+  """Oriented head outputs that predict the assigned boxes exactly: the face distances in each box's own frame
+  (the location's offset turned by -yaw) and the box's yaw."""
+  m = config.model
+  points = targets_lib.level_points(origin, m.n_voxels, m.voxel_size, 3)
+  assigned = targets_lib.assign_targets(points, boxes, labels, box_mask, limit=config.head.limit,
+                                        topk=config.head.centerness_topk, oriented=True)
+  flat = jnp.concatenate([p.reshape(-1, 3) for p in points])
+  positive = assigned['labels'] >= 0
+  n_classes = len(config.data.class_names)
+  cls = jnp.where(positive[:, None] & (jnp.arange(n_classes) == assigned['labels'][:, None]), 12.0, -12.0)
+  ctr = jnp.where(positive, 4.0 + 4.0 * assigned['centerness'], -12.0)
+  box = assigned['box_targets']
+  yaw = box[:, 6]
+  dx, dy = flat[:, 0] - box[:, 0], flat[:, 1] - box[:, 1]
+  local = jnp.stack([jnp.cos(yaw) * dx + jnp.sin(yaw) * dy, jnp.cos(yaw) * dy - jnp.sin(yaw) * dx,
+                     flat[:, 2] - box[:, 2]], -1)
+  half = box[:, 3:6] / 2
+  reg = jnp.stack([local[:, 0] + half[:, 0], half[:, 0] - local[:, 0], local[:, 1] + half[:, 1],
+                   half[:, 1] - local[:, 1], local[:, 2] + half[:, 2], half[:, 2] - local[:, 2], yaw], -1)
+  reg = jnp.where(positive[:, None], reg, 0.1)
+  outputs, start = {'cls': [], 'ctr': [], 'reg': []}, 0
+  for p in points:
+    size = int(np.prod(p.shape[:3]))
+    outputs['cls'].append(cls[start:start + size].reshape(p.shape[:3] + (n_classes,)))
+    outputs['ctr'].append(ctr[start:start + size].reshape(p.shape[:3]))
+    outputs['reg'].append(reg[start:start + size].reshape(p.shape[:3] + (7,)))
+    start += size
+  return outputs, assigned
+
+
+def test_perfect_oriented_head_outputs_score_map_one_on_every_level(root):
+  config = _tiny(root, **{'model.n_voxels': (16, 16, 16), 'head.oriented': True})
+  origin = jnp.asarray([0.0, 0.0, 1.0])
+  boxes = jnp.asarray([[-1.6, -1.6, 0.6, 1.6, 0.5, 0.9, 1.3], [1.0, 1.0, 1.0, 3.4, 2.4, 3.0, -1.1],
+                       [0.0, 0.0, 1.0, 5.6, 5.0, 5.6, 0.3]], jnp.float32)
+  labels = jnp.asarray([2, 0, 4], jnp.int32)
+  mask = jnp.ones((3,), bool)
+  outputs, assigned = _perfect_oriented_outputs(config, origin, boxes, labels, mask)
+  assert sorted(np.asarray(assigned['level_of_box']).tolist()) == [0, 1, 2]
+  outputs['count'] = jnp.ones(tuple(config.model.n_voxels), jnp.float32)
+  dets = jax.device_get(jax.jit(lambda o: eval_lib.detect_scene(o, origin, config))(outputs))
+  keep = dets['valid'].astype(bool)
+  assert dets['boxes'].shape[-1] == 7
+  prediction = {k: dets[k][keep] for k in ('boxes', 'scores', 'labels')}
+  truth = {'boxes': np.asarray(boxes), 'labels': np.asarray(labels)}
+  results = metrics.indoor_map([prediction], [truth], iou_thresholds=(0.25, 0.5),
+                               class_names=tuple(config.data.class_names))
+  assert results['mAP_0.25'] == pytest.approx(1.0) and results['mAP_0.50'] == pytest.approx(1.0)
+  # The same predictions with their yaw dropped miss the turned boxes: the metric reads the yaw.
+  flat = dict(prediction, boxes=prediction['boxes'][:, :6])
+  assert metrics.indoor_map([flat], [truth], iou_thresholds=(0.5,),
+                            class_names=tuple(config.data.class_names))['mAP_0.50'] < 1.0
+
+
+def test_oriented_training_step_and_evaluation_run(root):
+  """head.oriented end to end on the tiny config: the batch carries the yaw, the losses are finite and reach the
+  head's yaw channel, and the evaluation decodes [M, 7] boxes."""
+  config = _tiny(root, **{'head.oriented': True})
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config)
+  assert batch['boxes'].shape[-1] == 7
+  assert variables['params']['head']['reg_conv']['kernel'].shape[-1] == 7
+  key = jax.random.key(1, impl=config.rng_impl)
+
+  def detection(params):
+    outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                             rngs={'nerf': key}, mutable=['batch_stats'])
+    return objective.compute_losses(outputs, batch, config)['bbox']
+
+  value, grads = jax.jit(jax.value_and_grad(detection))(variables['params'])
+  assert np.isfinite(float(value)) and float(value) > 0
+  yaw_grad = grads['head']['reg_conv']['kernel'][..., 6]
+  assert float(jnp.sum(jnp.abs(yaw_grad))) > 0 and bool(jnp.all(jnp.isfinite(yaw_grad)))
+  eval_batch = _batch(config, train=False)
+  outputs = jax.jit(lambda v, b: model.apply(v, b, train=False, render=False))(variables, eval_batch)
+  heads = {k: jax.tree.map(lambda x: x[0], outputs[k]) for k in ('cls', 'ctr', 'reg', 'count')}
+  dets = jax.jit(lambda o, origin: eval_lib.detect_scene(o, origin, config))(heads, eval_batch['origin'][0])
+  assert dets['boxes'].shape == (config.head.max_outputs, 7)
+
+
 def test_two_scenes_on_one_device_are_the_mean_of_each_alone(root):
   config = _tiny(root, 'depth')
   model = train_lib.create_model(config)

@@ -52,6 +52,8 @@ def scene_features() -> tfds.features.FeaturesDict:
       'intrinsics': tfds.features.Tensor(shape=(3, 3), dtype=np.float64, encoding=tfds.features.Encoding.BYTES),
       'boxes': tfds.features.Tensor(shape=(None, 6), dtype=np.float32),
       'box_nyu40_ids': tfds.features.Tensor(shape=(None,), dtype=np.int32),
+      # The boxes' yaws (zeros for axis-aligned data); datasets prepared before it existed lack it: read as zeros.
+      'box_yaws': tfds.features.Tensor(shape=(None,), dtype=np.float32),
   })
 
 
@@ -98,7 +100,8 @@ class ScannetMultiview(tfds.core.GeneratorBasedBuilder):
       yield f'{index:06d}', {
           'scene_id': scene_id, 'frame_names': record.frame_names, 'frames': record.frames,
           'depth': record.depth, 'cam2world': record.cam2world, 'intrinsics': record.intrinsics,
-          'boxes': record.boxes, 'box_nyu40_ids': record.box_nyu40_ids}
+          'boxes': record.boxes, 'box_nyu40_ids': record.box_nyu40_ids,
+          'box_yaws': (np.zeros(len(record.boxes), np.float32) if record.box_yaws is None else record.box_yaws)}
 
 
 class SyntheticRooms(ScannetMultiview):
@@ -122,7 +125,7 @@ def synthetic_config_name(data_config) -> str:
   s = synthetic.generator_settings(data_config)
   height, width = s['render_size']
   return (f'v{s["version"]}_n{s["num_train_scenes"]}-{s["num_val_scenes"]}_f{s["frames_per_scene"]}_'
-          f'{height}x{width}_o{s["min_objects"]}-{s["max_objects"]}_s{s["seed"]}')
+          f'{height}x{width}_o{s["min_objects"]}-{s["max_objects"]}_s{s["seed"]}' + ('_yaw' if s.get('oriented') else ''))
 
 
 def _config_name(data_config) -> str:

@@ -61,6 +61,8 @@ class SceneRecord:
     labels: [K] int32 class index in the order of `nyu40_ids`, or -1 when read without a class mapping.
     box_nyu40_ids: [K] int32 NYU40 id of each box.
     skipped: reason -> number of frames dropped.
+    box_yaws: [K] float32 yaw of each box (radians about +z, `nerfdet_jax.boxes`), from the optional
+      <scene>_bbox_yaw.npy beside the boxes (this project's extension for oriented boxes); zeros without it.
   """
   scene_id: str
   frame_names: list[str]
@@ -72,6 +74,7 @@ class SceneRecord:
   labels: np.ndarray
   box_nyu40_ids: np.ndarray
   skipped: dict[str, int]
+  box_yaws: np.ndarray | None = None
 
 
 def check_root(root: str) -> str:
@@ -316,6 +319,7 @@ def read_scene(root: str, scene_id: str, nyu40_ids: Sequence[int] | None = None,
   check_poses(np.stack(poses) if poses else np.zeros((0, 4, 4)), f'Scene {scene_id} ({scene_dir})')
 
   boxes, box_ids = _read_boxes(instance_dir, scene_id)
+  yaws = _read_yaws(instance_dir, scene_id, len(boxes))
   image_hw = jpeg_size(frames[0]) if frames else None
   if image_hw is not None:
     check_boxes_seen(np.stack(raw_poses), axis_align, intrinsic[:3, :3], image_hw, boxes[:, :3].astype(np.float64),
@@ -324,11 +328,11 @@ def read_scene(root: str, scene_id: str, nyu40_ids: Sequence[int] | None = None,
     labels = np.full(len(boxes), -1, np.int32)
   else:
     keep, labels = map_labels(box_ids, nyu40_ids)
-    boxes, box_ids, labels = boxes[keep], box_ids[keep], labels[keep]
+    boxes, box_ids, labels, yaws = boxes[keep], box_ids[keep], labels[keep], yaws[keep]
   return SceneRecord(
       scene_id=scene_id, frame_names=frame_names, frames=frames, depth=depth,
       cam2world=np.stack(poses) if poses else np.zeros((0, 4, 4)), intrinsics=intrinsic[:3, :3].copy(),
-      boxes=boxes, labels=labels, box_nyu40_ids=box_ids, skipped=skipped)
+      boxes=boxes, labels=labels, box_nyu40_ids=box_ids, skipped=skipped, box_yaws=yaws)
 
 
 def read_frames(folder: str, *, load_depth: bool = True, label: str | None = None, sort_key=None
@@ -411,6 +415,18 @@ def read_frames(folder: str, *, load_depth: bool = True, label: str | None = Non
     log.warning('%s: skipped %d of %d frames (%s).', label or folder, dropped, len(names),
                 ', '.join(f'{k}: {v}{which(k)}' for k, v in sorted(skipped.items())))
   return frame_names, frames, depth, poses, skipped
+
+
+def _read_yaws(instance_dir: str, scene_id: str, num_boxes: int) -> np.ndarray:
+  """[K] float32 box yaws from the optional <scene>_bbox_yaw.npy (absent: zeros, the axis-aligned boxes)."""
+  path = os.path.join(instance_dir, f'{scene_id}_bbox_yaw.npy')
+  if not os.path.exists(path):
+    return np.zeros((num_boxes,), np.float32)
+  yaws = np.load(path)
+  if yaws.shape != (num_boxes,) or not np.all(np.isfinite(yaws)):
+    raise SceneDataError(f'{path} must hold {num_boxes} finite yaws (one per row of {scene_id}_aligned_bbox.npy, '
+                         f'radians); it has shape {yaws.shape}.')
+  return yaws.astype(np.float32)
 
 
 def _read_boxes(instance_dir: str, scene_id: str) -> tuple[np.ndarray, np.ndarray]:

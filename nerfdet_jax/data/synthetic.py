@@ -80,6 +80,9 @@ def generator_settings(data_config) -> dict:
       'max_objects': int(s['max_objects']),
       'seed': int(s['seed']),
   }
+  # Only when set, so that the axis-aligned rooms keep their settings (and folders) from before it existed.
+  if bool(s.get('oriented', False)):
+    settings['oriented'] = True
   problems = []
   if settings['num_train_scenes'] < 1 or settings['num_val_scenes'] < 0:
     problems.append('num_train_scenes must be >= 1 and num_val_scenes >= 0')
@@ -386,7 +389,7 @@ class Room:
   part_material: np.ndarray    # [P] material index
   face_material: np.ndarray    # [6] material of the room faces -x, +x, -y, +y, floor, ceiling
   object_classes: tuple        # K class names
-  boxes: np.ndarray            # [K, 6] centre + size
+  boxes: np.ndarray            # [K, 6] centre + size (oriented rooms: along the object's own axes)
   materials: Materials
   noise: np.ndarray            # [T, T] value-noise lattice
   light: np.ndarray            # [3] point light, world metres
@@ -395,6 +398,12 @@ class Room:
   cam2world: np.ndarray        # [F, 4, 4]
   intrinsics: np.ndarray       # [3, 3] at render_size
   render_size: tuple           # (H, W)
+  # Oriented rooms: object k is turned by yaws[k] (radians about +z, counter-clockwise) about its box centre; its
+  # parts (part_lo / part_hi) are given in the unturned pose. Axis-aligned rooms: None.
+  yaws: np.ndarray | None = None
+
+  def object_yaws(self) -> np.ndarray:
+    return np.zeros(len(self.boxes)) if self.yaws is None else np.asarray(self.yaws, np.float64)
 
   @property
   def nyu40_ids(self) -> np.ndarray:
@@ -419,11 +428,18 @@ def surface_distance(room: Room, points: np.ndarray) -> tuple[np.ndarray, np.nda
   outside_room = np.linalg.norm(np.maximum(np.maximum(room.room_lo - points, points - room.room_hi), 0.0), axis=-1)
   distance = np.where(inside_room, to_walls, outside_room)
   inside_part = np.zeros(len(points), bool)
-  for lo, hi in zip(room.part_lo, room.part_hi):
-    gap = np.maximum(np.maximum(lo - points, points - hi), 0.0)
+  yaws = room.object_yaws()
+  for lo, hi, k in zip(room.part_lo, room.part_hi, room.part_object):
+    local = points
+    if yaws[k] != 0:     # a turned object: the points in its own frame (distances are unchanged by the turn)
+      c, s = np.cos(yaws[k]), np.sin(yaws[k])
+      offset = points[:, :2] - room.boxes[k, :2]
+      local = np.concatenate([np.stack([c * offset[:, 0] + s * offset[:, 1], c * offset[:, 1] - s * offset[:, 0]],
+                                       -1) + room.boxes[k, :2], points[:, 2:]], axis=1)
+    gap = np.maximum(np.maximum(lo - local, local - hi), 0.0)
     outside = np.linalg.norm(gap, axis=-1)
-    within = np.all((points >= lo) & (points <= hi), axis=-1)
-    depth_inside = np.minimum(points - lo, hi - points).min(-1)
+    within = np.all((local >= lo) & (local <= hi), axis=-1)
+    depth_inside = np.minimum(local - lo, hi - local).min(-1)
     distance = np.minimum(distance, np.where(within, depth_inside, outside))
     inside_part |= within
   return distance, inside_room & ~inside_part
@@ -484,7 +500,8 @@ def generate_room(settings: Mapping, split: str, index: int) -> Room:
     half = size[:2] / 2
     positions, targets = _camera_loop(rng, half, settings['frames_per_scene'])
     objects = _place_objects(rng, half, positions[:, :2], int(rng.integers(settings['min_objects'],
-                                                                            settings['max_objects'] + 1)))
+                                                                            settings['max_objects'] + 1)),
+                             oriented=bool(settings.get('oriented', False)))
     if len(objects) >= settings['min_objects']:
       break
   else:
@@ -497,7 +514,7 @@ def generate_room(settings: Mapping, split: str, index: int) -> Room:
   params = walls + [_material(rng, 'floor'), _material(rng, 'ceiling')]
   face_material = np.arange(6)
   part_lo, part_hi, part_object, part_material = [], [], [], []
-  for object_index, (name, lo, hi, roles, part_roles) in enumerate(objects):
+  for object_index, (name, lo, hi, roles, part_roles, _) in enumerate(objects):
     role_material = {}
     for role, family in roles.items():
       role_material[role] = len(params)
@@ -526,13 +543,20 @@ def generate_room(settings: Mapping, split: str, index: int) -> Room:
       object_classes=tuple(o[0] for o in objects), boxes=np.stack(boxes),
       materials=_stack_materials(params), noise=rng.random((64, 64)).astype(np.float32),
       light=light, light_power=float(rng.uniform(0.9, 1.2)), ambient=float(rng.uniform(0.3, 0.42)),
-      cam2world=cam2world, intrinsics=camera_intrinsics((height, width)), render_size=(height, width))
+      cam2world=cam2world, intrinsics=camera_intrinsics((height, width)), render_size=(height, width),
+      yaws=np.array([o[5] for o in objects]) if settings.get('oriented', False) else None)
 
 
-def _place_objects(rng: np.random.Generator, half: np.ndarray, cameras_xy: np.ndarray, count: int):
+def _place_objects(rng: np.random.Generator, half: np.ndarray, cameras_xy: np.ndarray, count: int,
+                   oriented: bool = False):
   """Places up to `count` pieces of furniture on the floor: no overlaps, clear of the cameras, some at walls.
 
-  Returns a list of (class name, part lo [P, 3], part hi [P, 3], role -> family, role of each part).
+  Axis-aligned rooms turn each object by a multiple of 90 degrees and give its parts in the turned pose. Oriented
+  rooms give the parts unturned (the object's own frame, placed at its centre) with a yaw: the quarter turn of a
+  piece against a wall (half of the wall classes), any angle for a free-standing one; placement then uses the
+  turned footprint's extent.
+
+  Returns a list of (class name, part lo [P, 3], part hi [P, 3], role -> family, role of each part, yaw).
   """
   names = list(_CLASS_WEIGHTS)
   weights = np.array([_CLASS_WEIGHTS[n] for n in names])
@@ -545,7 +569,8 @@ def _place_objects(rng: np.random.Generator, half: np.ndarray, cameras_xy: np.nd
     name = allowed[rng.choice(len(allowed), p=p / p.sum())]
     parts, families = _BUILDERS[name](rng)
     for _ in range(30):
-      if name in _WALL_CLASSES and rng.random() < 0.85:
+      # Oriented rooms put half of the wall pieces against a wall (the other half stand free, at any angle).
+      if name in _WALL_CLASSES and rng.random() < (0.5 if oriented else 0.85):
         turns = int(rng.integers(4))           # back to wall +y, -x, -y, +x
         extent = _footprint_size(parts, turns)
         gap = rng.uniform(0.0, 0.05)
@@ -558,9 +583,15 @@ def _place_objects(rng: np.random.Generator, half: np.ndarray, cameras_xy: np.nd
         across = 1 - along_axis
         sign = 1.0 if turns in (0, 3) else -1.0
         centre[across] = sign * (half[across] - gap - extent[across] / 2)
+        yaw = turns * np.pi / 2
       else:
         turns = int(rng.integers(4))
         extent = _footprint_size(parts, turns)
+        yaw = turns * np.pi / 2
+        if oriented:
+          yaw = float(rng.uniform(-np.pi, np.pi))
+          size = _footprint_size(parts, 0)
+          extent = np.abs(np.cos(yaw)) * size + np.abs(np.sin(yaw)) * size[::-1]
         room_half = half - extent / 2 - 0.05
         if np.any(room_half <= 0):
           continue
@@ -571,8 +602,8 @@ def _place_objects(rng: np.random.Generator, half: np.ndarray, cameras_xy: np.nd
       if any(np.all(lo < other_hi + _OBJECT_GAP) and np.all(other_lo < hi + _OBJECT_GAP)
              for other_lo, other_hi in footprints):
         continue
-      part_lo, part_hi = _place_parts(parts, turns, centre)
-      placed.append((name, part_lo, part_hi, families, [role for _, role in parts]))
+      part_lo, part_hi = _place_parts(parts, 0 if oriented else turns, centre)
+      placed.append((name, part_lo, part_hi, families, [role for _, role in parts], yaw if oriented else 0.0))
       footprints.append((lo, hi))
       break
   return placed
@@ -645,24 +676,35 @@ def render_view(room: Room, cam2world: np.ndarray, intrinsics: np.ndarray | None
   material = room.face_material[axis * 2 + positive]
   instance = np.full(num_rays, -1, np.int32)
 
-  # Furniture, nearest object first; each object is tested only on the pixels of its projected bounding box.
+  # Furniture, nearest object first; each object is tested only on the pixels of its projected bounding box. A
+  # turned object (oriented rooms) is hit-tested in its own frame: the rays turned by -yaw about its centre.
   world2cam = np.linalg.inv(cam2world)
   order = np.argsort(np.linalg.norm(room.boxes[:, :3] - cam2world[:3, 3], axis=-1))
   part_lo, part_hi = room.part_lo.astype(np.float32), room.part_hi.astype(np.float32)
+  yaws = room.object_yaws()
+  ray_object = np.full(num_rays, -1, np.int64)    # the turned object a ray hits (-1: none)
   for k in order:
     part_ids = np.nonzero(room.part_object == k)[0]
     lo, hi = part_lo[part_ids], part_hi[part_ids]
     obj_lo, obj_hi = lo.min(0), hi.max(0)
-    rays = _rays_in_projected_box(obj_lo, obj_hi, world2cam, intrinsics, height, width)
+    turned = yaws[k] != 0
+    if turned:
+      k_origin, k_dirs = _to_object_frame(origin, dirs, room.boxes[k, :2], yaws[k])
+      k_inv = [np.float32(1) / d for d in k_dirs]
+      world_lo, world_hi = _turned_extent(obj_lo, obj_hi, room.boxes[k, :2], yaws[k])
+    else:
+      k_origin, k_inv = origin, inv_dir
+      world_lo, world_hi = obj_lo, obj_hi
+    rays = _rays_in_projected_box(world_lo, world_hi, world2cam, intrinsics, height, width)
     if rays is None:
       rays = np.arange(num_rays)
     if rays.size == 0:
       continue
-    near, far, _ = _slab(origin, [d[rays] for d in inv_dir], obj_lo, obj_hi)
+    near, far, _ = _slab(k_origin, [d[rays] for d in k_inv], obj_lo, obj_hi)
     rays = rays[(near <= far) & (far > 0) & (near < t[rays])]
     if rays.size == 0:
       continue
-    near, far, entry = _slab(origin, [d[rays, None] for d in inv_dir], lo[None], hi[None])
+    near, far, entry = _slab(k_origin, [d[rays, None] for d in k_inv], lo[None], hi[None])
     near = np.where((near <= far) & (near > 0), near, np.inf)
     best = near.argmin(-1)
     picked = np.arange(len(rays))
@@ -673,21 +715,62 @@ def render_view(room: Room, cam2world: np.ndarray, intrinsics: np.ndarray | None
     axis[rays] = entry[picked, best]
     material[rays] = room.part_material[part_ids[best]]
     instance[rays] = k
+    ray_object[rays] = k if turned else -1
 
   points = [origin[a] + dirs[a] * t for a in range(3)]
-  # Lambertian shading: the normal is +-e_axis, facing the camera.
+  # Lambertian shading: the normal is +-e_axis (of the object's own frame for a turned object), facing the camera.
   to_light = [np.float32(room.light[a]) - points[a] for a in range(3)]
   distance = np.sqrt(to_light[0] ** 2 + to_light[1] ** 2 + to_light[2] ** 2)
-  facing = -np.sign(np.choose(axis, dirs)) * np.choose(axis, to_light)
+  # Texture coordinates: the two in-plane axes of the face (x-face: y, z; y-face: x, z; z-face: x, y).
+  frame_dirs, frame_points, frame_light = dirs, points, to_light
+  hit_turned = np.nonzero(ray_object >= 0)[0]
+  if hit_turned.size:
+    centre = room.boxes[ray_object[hit_turned], :2]
+    yaw = yaws[ray_object[hit_turned]]
+    frame_dirs, frame_points, frame_light = [list(v) for v in (dirs, points, to_light)]
+    turned_points = _turn_xy([points[0][hit_turned] - centre[:, 0], points[1][hit_turned] - centre[:, 1]], -yaw)
+    turned_dirs = _turn_xy([dirs[0][hit_turned], dirs[1][hit_turned]], -yaw)
+    turned_light = _turn_xy([to_light[0][hit_turned], to_light[1][hit_turned]], -yaw)
+    for a in range(2):
+      frame_points[a] = frame_points[a].copy()
+      frame_points[a][hit_turned] = turned_points[a] + centre[:, a]
+      frame_dirs[a] = frame_dirs[a].copy()
+      frame_dirs[a][hit_turned] = turned_dirs[a]
+      frame_light[a] = frame_light[a].copy()
+      frame_light[a][hit_turned] = turned_light[a]
+  facing = -np.sign(np.choose(axis, frame_dirs)) * np.choose(axis, frame_light)
   lambert = np.maximum(facing / distance, 0)
   falloff = np.float32(room.light_power) / (1 + np.float32(0.04) * distance ** 2)
   shade = np.float32(room.ambient) + np.float32(1 - room.ambient) * lambert * falloff
-  # Texture coordinates: the two in-plane world axes of the face (x-face: y, z; y-face: x, z; z-face: x, y).
-  coord_s = np.where(axis == 0, points[1], points[0])
-  coord_t = np.where(axis == 2, points[1], points[2])
+  coord_s = np.where(axis == 0, frame_points[1], frame_points[0])
+  coord_t = np.where(axis == 2, frame_points[1], frame_points[2])
   albedo = shade_texture(room.materials, room.noise, material, np.stack([coord_s, coord_t], -1))
   rgb = np.clip(albedo * shade[:, None] * 255 + 0.5, 0, 255).astype(np.uint8).reshape(height, width, 3)
   return rgb, t.reshape(height, width), instance.reshape(height, width)
+
+
+def _turn_xy(xy, yaw):
+  """[x, y] arrays turned counter-clockwise by yaw (radians, scalar or per element), as float32."""
+  c, s = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
+  return [c * xy[0] - s * xy[1], s * xy[0] + c * xy[1]]
+
+
+def _to_object_frame(origin, dirs, centre_xy, yaw):
+  """A ray bundle (origin [3], dirs 3 x [R]) in the frame of an object turned by yaw about centre_xy."""
+  centre = np.asarray(centre_xy, np.float32)
+  ox, oy = _turn_xy([origin[0] - centre[0], origin[1] - centre[1]], -yaw)
+  dx, dy = _turn_xy([dirs[0], dirs[1]], -yaw)
+  dx = np.where(np.abs(dx) < 1e-12, np.copysign(np.float32(1e-12), dx), dx)
+  dy = np.where(np.abs(dy) < 1e-12, np.copysign(np.float32(1e-12), dy), dy)
+  return np.array([ox + centre[0], oy + centre[1], origin[2]], np.float32), [dx, dy, dirs[2]]
+
+
+def _turned_extent(lo, hi, centre_xy, yaw):
+  """The world axis-aligned extent of the box [lo, hi] (object frame) turned by yaw about centre_xy."""
+  corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])], np.float64) - centre_xy
+  c, s = np.cos(yaw), np.sin(yaw)
+  turned = corners @ np.array([[c, s], [-s, c]]) + centre_xy
+  return (np.array([*turned.min(0), lo[2]], np.float32), np.array([*turned.max(0), hi[2]], np.float32))
 
 
 def _rays_in_projected_box(lo, hi, world2cam, intrinsics, height, width):
@@ -745,7 +828,10 @@ def write_scene(root: str, room: Room) -> None:
     instance_dir = os.path.join(root, 'scannet_instance_data')
     os.makedirs(instance_dir, exist_ok=True)
     bbox = np.concatenate([room.boxes, room.nyu40_ids[:, None].astype(np.float64)], axis=1)
-    for suffix, array in (('aligned_bbox', bbox), ('axis_align_matrix', np.eye(4))):
+    arrays = [('aligned_bbox', bbox), ('axis_align_matrix', np.eye(4))]
+    if room.yaws is not None:
+      arrays.append(('bbox_yaw', np.asarray(room.yaws, np.float32)))
+    for suffix, array in arrays:
       np.save(os.path.join(tmp, f'{suffix}.npy'), array)
       os.replace(os.path.join(tmp, f'{suffix}.npy'), os.path.join(instance_dir, f'{room.scene_id}_{suffix}.npy'))
     target = os.path.join(root, 'posed_images', room.scene_id)

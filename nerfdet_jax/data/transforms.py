@@ -48,6 +48,7 @@ class SceneOptions:
   train: bool
   height_ratio_intrinsics: bool = False  # config.model.original.height_ratio_intrinsics
   unpadded_hw: tuple[int, int] | None = None  # config.model.original.image_hw when set: every frame must resize to it
+  box_dim: int = 6                   # 7 with config.head.oriented: the boxes carry their yaw
 
 
 def view_counts(config, *, train: bool) -> tuple[int, int]:
@@ -72,7 +73,13 @@ def scene_options(config, *, train: bool) -> SceneOptions:
       max_boxes=int(d.max_boxes), nyu40_ids=tuple(int(v) for v in d.nyu40_ids), eval_seed=int(d.eval_seed),
       train=train, height_ratio_intrinsics=bool(config.model.original.height_ratio_intrinsics),
       unpadded_hw=(tuple(int(v) for v in config.model.original.image_hw)
-                   if tuple(config.model.original.image_hw) != (0, 0) else None))
+                   if tuple(config.model.original.image_hw) != (0, 0) else None),
+      box_dim=box_dim(config))
+
+
+def box_dim(config) -> int:
+  """Columns of the batch's boxes: 6 (centre, size), 7 with the yaw for an oriented head."""
+  return 7 if bool(config.head.oriented) else 6
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -277,12 +284,17 @@ def make_scene_example(record: dict, options: SceneOptions, rng: np.random.Gener
   origin = (np.asarray(options.origin) + shift).astype(np.float32)
 
   keep, labels = scannet.map_labels(np.asarray(record['box_nyu40_ids']), options.nyu40_ids)
-  boxes = np.asarray(record['boxes'], np.float32).reshape(-1, 6)[keep]
+  boxes = np.asarray(record['boxes'], np.float32).reshape(-1, 6)
+  if options.box_dim == 7:
+    yaws = record.get('box_yaws')
+    yaws = np.zeros(len(boxes), np.float32) if yaws is None else np.asarray(yaws, np.float32).reshape(-1)
+    boxes = np.concatenate([boxes, yaws[:, None]], axis=1)
+  boxes = boxes[keep]
   labels = labels[keep]
   if len(boxes) > options.max_boxes:
     raise errors.ConfigError(f'Scene {scene_id} has {len(boxes)} boxes, more than config.data.max_boxes = '
                      f'{options.max_boxes}; raise max_boxes.')
-  padded_boxes = np.zeros((options.max_boxes, 6), np.float32)
+  padded_boxes = np.zeros((options.max_boxes, options.box_dim), np.float32)
   padded_labels = np.full((options.max_boxes,), -1, np.int32)
   box_mask = np.zeros((options.max_boxes,), bool)
   padded_boxes[:len(boxes)], padded_labels[:len(boxes)], box_mask[:len(boxes)] = boxes, labels, True

@@ -20,11 +20,14 @@ class ImVoxelHead(nn.Module):
   """Per-level centerness, face distances and class logits from three 3x3x3 convolutions shared by all levels.
 
   reg = exp(scale_l * conv(x)): the six distances (dx_min, dx_max, dy_min, dy_max, dz_min, dz_max) in metres from
-  each location to the faces of its box, with one learned scalar `scale_l` (init 1) per level. All outputs are
+  each location to the faces of its box, with one learned scalar `scale_l` (init 1) per level. `oriented=True`
+  (the original's `SunRgbdImVoxelHeadV2`) adds a 7th output, the box's yaw in radians, unscaled and without exp;
+  the distances are then along the box's own axes (`boxes.decode_oriented`). All outputs are
   float32 whatever the compute dtype, so the exp and the losses never run in bfloat16.
   """
   n_classes: int                  # K class logits per location
   n_levels: int = 3               # number of input levels, one Scale parameter each
+  oriented: bool = False          # 7 regression outputs: the 6 distances in the box's own frame + a raw yaw
   conv_impl: str = 'auto'         # Conv3D implementation (same values whichever)
   dtype: jnp.dtype = jnp.float32  # compute dtype of the convolutions
 
@@ -45,11 +48,12 @@ class ImVoxelHead(nn.Module):
     normal = nn.initializers.normal(INIT_STD)
     channels = features[0].shape[-1]
     # The three convolutions' parameters, under the original's names; they are applied as ONE convolution with
-    # 1 + 6 + K output channels (the same values: output channels are independent), which reads and transforms
+    # 1 + 6 (7) + K output channels (the same values: output channels are independent), which reads and transforms
     # each level once instead of three times.
     cls_prior = -math.log((1.0 - CLS_PRIOR_PROB) / CLS_PRIOR_PROB)
     kernels, biases = [], []
-    for name, width, bias_init in (('centerness_conv', 1, None), ('reg_conv', 6, None),
+    n_reg = 7 if self.oriented else 6
+    for name, width, bias_init in (('centerness_conv', 1, None), ('reg_conv', n_reg, None),
                                    ('cls_conv', self.n_classes, nn.initializers.constant(cls_prior))):
       kernel, bias = _ConvParams(width, channels, normal, bias_init, name=name)()
       kernels.append(kernel)
@@ -65,8 +69,11 @@ class ImVoxelHead(nn.Module):
                          f'{x.shape[-1]}.')
       out = conv3d(x.astype(self.dtype), kernel, 1, 1, self.conv_impl) + bias
       outputs['ctr'].append(out[..., 0].astype(jnp.float32))
-      outputs['reg'].append(jnp.exp(scale * out[..., 1:7].astype(jnp.float32)))
-      outputs['cls'].append(out[..., 7:].astype(jnp.float32))
+      distances = jnp.exp(scale * out[..., 1:7].astype(jnp.float32))
+      if self.oriented:
+        distances = jnp.concatenate([distances, out[..., 7:8].astype(jnp.float32)], axis=-1)
+      outputs['reg'].append(distances)
+      outputs['cls'].append(out[..., 1 + n_reg:].astype(jnp.float32))
     return outputs
 
 

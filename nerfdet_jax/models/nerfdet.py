@@ -233,7 +233,8 @@ class NeRFDet(nn.Module):
                                             conv_impl=m.conv3d_impl, dtype=dtype, name='neck')(
                                                 volume.astype(dtype), train=train)
       head_out = head_lib.ImVoxelHead(n_classes=len(cfg.data.class_names), n_levels=len(levels),
-                                      conv_impl=m.conv3d_impl, dtype=dtype, name='head')(levels)
+                                      oriented=bool(cfg.head.oriented), conv_impl=m.conv3d_impl, dtype=dtype,
+                                      name='head')(levels)
       outputs.update(head_out)
 
     if return_fields:
