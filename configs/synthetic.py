@@ -95,6 +95,7 @@ def _oriented(c: ml_collections.ConfigDict) -> None:
   # Its own rooms folder: the generator settings differ from the axis-aligned rooms'.
   d.root = os.path.join(os.path.dirname(d.root), os.path.basename(d.root) + '_oriented')
   c.head.oriented = True
+  c.head.multilabel_nms = True          # the original's oriented head: box3d_multiclass_nms over every class score
 
 
 def _tiny(c: ml_collections.ConfigDict) -> None:

@@ -158,7 +158,8 @@ def decode_distances(points: Array, distances: Array) -> Array:
 
 def decode_detections(cls_logits: Sequence[Array], ctr_logits: Sequence[Array], distances: Sequence[Array],
                       points: Sequence[Array], valid: Sequence[Array], *, nms_pre: int, score_thr: float,
-                      iou_thr: float, max_outputs: int, oriented: bool = False) -> dict[str, Array]:
+                      iou_thr: float, max_outputs: int, oriented: bool = False,
+                      multilabel: bool = False) -> dict[str, Array]:
   """Head outputs of ONE scene -> final detections (the original's `_get_bboxes_single` + `_nms`).
 
   Per level: scores = sigmoid(cls) * sigmoid(ctr) * valid; the `nms_pre` locations with the highest max class score
@@ -177,6 +178,9 @@ def decode_detections(cls_logits: Sequence[Array], ctr_logits: Sequence[Array], 
     max_outputs: static int, output slots.
     oriented: distances [N_l, 7] in the box's frame + yaw (`decode_oriented`), suppression by the bird's-eye
       oriented IoU (`oriented_nms`), boxes [M, 7] out.
+    multilabel: every (location, class) pair is a candidate with that class's score, as mmdetection3d's
+      `box3d_multiclass_nms` (the original's oriented head) instead of each location's best class only (its
+      axis-aligned head): N x K candidates (N the kept locations of all levels), so NMS costs K times more.
 
   Returns:
     dict with boxes [M, 6] (oriented: [M, 7]) centre + size world metres, scores [M], labels [M] int32 and valid [M] bool, M =
@@ -196,16 +200,28 @@ def decode_detections(cls_logits: Sequence[Array], ctr_logits: Sequence[Array], 
     level_scores.append(scores)
   decoded = jnp.concatenate(level_boxes, axis=0)
   class_scores = jnp.concatenate(level_scores, axis=0)
-  labels = jnp.argmax(class_scores, axis=1).astype(jnp.int32)
-  scores = jnp.max(class_scores, axis=1)
   if oriented:
-    keep, keep_valid = oriented_nms(decoded, scores, labels, iou_thr, max_outputs, scores > score_thr, bev=True)
+    iou_row = lambda i: oriented_iou_aligned(decoded[i], decoded, bev=True)
     boxes = decoded
   else:
-    keep, keep_valid = _greedy_nms(decoded, scores, labels, iou_thr, max_outputs, scores > score_thr)
+    iou_row = lambda i: _corner_iou(decoded[i], decoded)
     boxes = corners_to_center_size(decoded)
+  if multilabel:
+    # Candidate p = (location p // K, class p % K). The boxes are the locations', so one step computes the IoU of
+    # the kept location with the N locations once and repeats it over the classes (the labels keep it per class).
+    num_classes = class_scores.shape[1]
+    scores = class_scores.reshape(-1)
+    labels = jnp.tile(jnp.arange(num_classes, dtype=jnp.int32), class_scores.shape[0])
+    keep, keep_valid = _greedy_nms_with(lambda p: jnp.repeat(iou_row(p // num_classes), num_classes), scores,
+                                        labels, iou_thr, max_outputs, scores > score_thr)
+    location = keep // num_classes
+  else:
+    labels = jnp.argmax(class_scores, axis=1).astype(jnp.int32)
+    scores = jnp.max(class_scores, axis=1)
+    keep, keep_valid = _greedy_nms_with(iou_row, scores, labels, iou_thr, max_outputs, scores > score_thr)
+    location = keep
   return {
-      'boxes': jnp.where(keep_valid[:, None], boxes[keep], 0.0),
+      'boxes': jnp.where(keep_valid[:, None], boxes[location], 0.0),
       'scores': jnp.where(keep_valid, scores[keep], 0.0),
       'labels': jnp.where(keep_valid, labels[keep], 0),
       'valid': keep_valid,

@@ -164,6 +164,9 @@ def base_config() -> ml_collections.ConfigDict:
   h.oriented = False                    # oriented boxes (yaw): the original's SunRgbdImVoxelHeadV2 (7 regression
                                         # outputs, targets in the box's frame, rotated IoU loss, rotated NMS);
                                         # the batch's boxes then carry their yaw ([S, B, 7])
+  h.multilabel_nms = False              # NMS candidates: every (location, class) pair above score_thr (the
+                                        # original's oriented head, box3d_multiclass_nms) instead of each
+                                        # location's best class (its ScanNet head); the oriented configs set True
   h.max_outputs = 1000                  # fixed-size NMS output (valid mask marks the real ones)
 
   # ------------------------------------------------------------------ optimiser

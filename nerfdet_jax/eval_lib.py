@@ -60,7 +60,7 @@ def detect_scene(outputs: dict, origin: jax.Array, config: ml_collections.Config
       [r.reshape(-1, r.shape[-1]).astype(jnp.float32) for r in outputs['reg']],
       [p.reshape(-1, 3) for p in geometry.level_points], geometry.level_valid,
       nms_pre=h.nms_pre, score_thr=h.score_thr, iou_thr=h.iou_thr, max_outputs=h.max_outputs,
-      oriented=bool(h.oriented))
+      oriented=bool(h.oriented), multilabel=bool(h.multilabel_nms))
 
 
 def make_predict_fn(config: ml_collections.ConfigDict, model, mesh):

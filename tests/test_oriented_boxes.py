@@ -227,3 +227,31 @@ def test_convex_intersection_area_vmaps_and_jits():
   batched = jax.jit(jax.vmap(boxes_lib.oriented_iou_aligned))(a, b)
   np.testing.assert_allclose(batched, one_by_one, atol=1e-6)
   assert batched.shape == (8,)
+
+
+def test_multilabel_decoding_against_per_class_nms():
+  """multilabel=True: every (location, class) score is a candidate, NMS is per class (mmdetection3d's
+  box3d_multiclass_nms): a plain-python per-class greedy reference over the same decoded boxes."""
+  rng = np.random.default_rng(8)
+  n, k = 40, 3
+  points = rng.uniform(-1.5, 1.5, (n, 3)).astype(np.float32)
+  pred = np.concatenate([rng.uniform(0.2, 0.8, (n, 6)), rng.uniform(-3, 3, (n, 1))], 1).astype(np.float32)
+  cls = rng.normal(0, 2, (n, k)).astype(np.float32)
+  ctr = rng.normal(0, 1, (n,)).astype(np.float32)
+  out = boxes_lib.decode_detections([cls], [ctr], [pred], [points], [np.ones(n, bool)], nms_pre=0, score_thr=0.05,
+                                    iou_thr=0.25, max_outputs=n * k, oriented=True, multilabel=True)
+  decoded = np.asarray(boxes_lib.decode_oriented(jnp.asarray(points), jnp.asarray(pred)))
+  scores = 1 / (1 + np.exp(-cls)) * (1 / (1 + np.exp(-ctr)))[:, None]
+  kept = []
+  for c in range(k):
+    idx = [i for i in range(n) if scores[i, c] > 0.05]
+    for i in _greedy_reference(decoded[idx], scores[idx, c], [0] * len(idx), 0.25, True):
+      kept.append((scores[idx[i], c], c, idx[i]))
+  kept.sort(key=lambda x: -x[0])
+  valid = np.asarray(out['valid'])
+  assert valid.sum() == len(kept) > n // 2
+  np.testing.assert_allclose(np.asarray(out['scores'])[valid], [x[0] for x in kept], rtol=1e-5)
+  np.testing.assert_array_equal(np.asarray(out['labels'])[valid], [x[1] for x in kept])
+  np.testing.assert_allclose(np.asarray(out['boxes'])[valid], decoded[[x[2] for x in kept]], atol=1e-5)
+  # Some location is kept under two classes: what the best-class decoding cannot give.
+  assert len({x[2] for x in kept}) < len(kept)
