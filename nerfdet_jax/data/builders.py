@@ -31,13 +31,14 @@ from etils import epath
 
 from nerfdet_jax import errors
 from nerfdet_jax import files
+from nerfdet_jax.data import arkitscenes
 from nerfdet_jax.data import scannet
 from nerfdet_jax.data import synthetic
 
 log = logging.getLogger(__name__)
 
 DATASET_VERSION = '1.0.0'
-NAMES = ('scannet_multiview', 'synthetic_rooms')
+NAMES = ('scannet_multiview', 'synthetic_rooms', 'arkitscenes_3dod')
 
 
 def scene_features() -> tfds.features.FeaturesDict:
@@ -120,6 +121,39 @@ class SyntheticRooms(ScannetMultiview):
         metadata=tfds.core.MetadataDict())
 
 
+class ArkitScenes3dod(ScannetMultiview):
+  """ARKitScenes 3DOD videos (`data/arkitscenes.py`), read from `manual_dir` (the folder holding Training/ and
+  Validation/): lowres_wide PNG frames as stored, lowres_depth PNGs, poses in a floor-at-zero frame, oriented boxes
+  with the taxonomy's class ids."""
+
+  name = 'arkitscenes_3dod'
+  MANUAL_DOWNLOAD_INSTRUCTIONS = f'Put ARKitScenes 3DOD in {arkitscenes.LAYOUT_HELP}'
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    return tfds.core.DatasetInfo(
+        builder=self, description=self.__doc__, features=scene_features(), disable_shuffling=True,
+        metadata=tfds.core.MetadataDict(), homepage='https://github.com/apple/ARKitScenes')
+
+  def _split_generators(self, dl_manager):
+    root = arkitscenes.check_root(dl_manager.manual_dir)
+    videos = arkitscenes.list_videos(root)
+    self.info.metadata['source'] = root
+    self.info.metadata['source_fingerprint'] = arkitscenes.source_fingerprint(root)
+    self.info.metadata['scenes'] = {}
+    return {split: self._generate_videos(split, items) for split, items in videos.items()}
+
+  def _generate_videos(self, split: str, items):
+    scenes = self.info.metadata['scenes'].setdefault(split, [])
+    for index, (video_id, folder) in enumerate(items):
+      record = arkitscenes.read_video(folder, video_id)
+      scenes.append({'scene_id': video_id, 'num_frames': len(record.frames),
+                     'box_nyu40_ids': [int(n) for n in record.box_nyu40_ids]})
+      yield f'{index:06d}', {
+          'scene_id': video_id, 'frame_names': record.frame_names, 'frames': record.frames,
+          'depth': record.depth, 'cam2world': record.cam2world, 'intrinsics': record.intrinsics,
+          'boxes': record.boxes, 'box_nyu40_ids': record.box_nyu40_ids, 'box_yaws': record.box_yaws}
+
+
 def synthetic_config_name(data_config) -> str:
   """The builder config name of the synthetic rooms: the generator settings, spelled out."""
   s = synthetic.generator_settings(data_config)
@@ -131,7 +165,7 @@ def synthetic_config_name(data_config) -> str:
 def _config_name(data_config) -> str:
   if data_config.name == 'synthetic_rooms':
     return synthetic_config_name(data_config)
-  if data_config.name == 'scannet_multiview':
+  if data_config.name in ('scannet_multiview', 'arkitscenes_3dod'):
     return 'default'
   raise errors.ConfigError(f'config.data.name is {data_config.name!r}; known datasets: {", ".join(NAMES)}.')
 
@@ -237,17 +271,28 @@ def prepare_scannet(src: str, data_dir: str, *, overwrite: bool = False) -> str:
   """
   root = scannet.check_root(src)
   scannet.check_splits(root)         # before anything is written under data_dir
-  path = os.path.join(os.path.abspath(os.path.expanduser(data_dir)), ScannetMultiview.name, 'default',
-                      DATASET_VERSION)
-  with _preparation_lock(data_dir, ScannetMultiview.name):
-    return _prepare_scannet_locked(root, path, data_dir, overwrite)
+  return _prepare_from_source(ScannetMultiview, root, data_dir, overwrite, scannet.source_fingerprint)
 
 
-def _prepare_scannet_locked(root: str, path: str, data_dir: str, overwrite: bool) -> str:
+def prepare_arkitscenes(src: str, data_dir: str, *, overwrite: bool = False) -> str:
+  """Prepares `arkitscenes_3dod` from an ARKitScenes 3DOD folder (`data/arkitscenes.py`); returns the dataset
+  folder. Reuse, refusal and `overwrite` as `prepare_scannet`."""
+  root = arkitscenes.check_root(src)
+  arkitscenes.list_videos(root)      # before anything is written under data_dir
+  return _prepare_from_source(ArkitScenes3dod, root, data_dir, overwrite, arkitscenes.source_fingerprint)
+
+
+def _prepare_from_source(builder_class, root: str, data_dir: str, overwrite: bool, fingerprint_fn) -> str:
+  path = os.path.join(os.path.abspath(os.path.expanduser(data_dir)), builder_class.name, 'default', DATASET_VERSION)
+  with _preparation_lock(data_dir, builder_class.name):
+    return _prepare_locked(builder_class, root, path, data_dir, overwrite, fingerprint_fn)
+
+
+def _prepare_locked(builder_class, root: str, path: str, data_dir: str, overwrite: bool, fingerprint_fn) -> str:
   if not is_prepared(path):
-    return _prepare(ScannetMultiview, 'default', root, data_dir)
+    return _prepare(builder_class, 'default', root, data_dir)
   metadata = dict(tfds.builder_from_directory(path).info.metadata or {})
-  fingerprint = scannet.source_fingerprint(root)
+  fingerprint = fingerprint_fn(root)
   old_source, old_fingerprint = metadata.get('source'), metadata.get('source_fingerprint')
   if old_source == root and old_fingerprint == fingerprint:
     log.info('%s is prepared from %s, which has not changed: reusing it.', path, root)
@@ -266,7 +311,7 @@ def _prepare_scannet_locked(root: str, path: str, data_dir: str, overwrite: bool
   aside = f'{path}.replaced-{os.getpid()}'
   os.rename(path, aside)
   try:
-    prepared = _prepare(ScannetMultiview, 'default', root, data_dir)
+    prepared = _prepare(builder_class, 'default', root, data_dir)
   except BaseException:
     shutil.rmtree(path, ignore_errors=True)
     os.rename(aside, path)
@@ -298,6 +343,12 @@ def ensure_prepared(data_config, *, progress: bool = True) -> str:
     # Several processes of one run may get here at once: the first prepares, the others wait and reuse it.
     with _preparation_lock(str(data_config.data_dir), data_config.name):
       return path if is_prepared(path) else prepare_synthetic(data_config, progress=progress)
+  if data_config.name == 'arkitscenes_3dod':
+    src = str(data_config.root) or '<download_dir>/3dod'
+    raise errors.MissingInputError(
+        f'No prepared {data_config.name} dataset in {path}. Prepare it once with\n'
+        f'  python -m nerfdet_jax.data.prepare arkitscenes --src={src} --data_dir={data_config.data_dir}\n'
+        f'where the source folder is in {arkitscenes.LAYOUT_HELP}')
   src = str(data_config.root) or '<folder in the ScanNet posed-images layout>'
   raise errors.MissingInputError(
       f'No prepared {data_config.name} dataset in {path}. Prepare it once with\n'

@@ -1,6 +1,7 @@
 """Prepares a dataset once (TFDS array_record shards; no TensorFlow needed).
 
   nerfdet-prepare scannet --src=/data/scannet --data_dir=~/tensorflow_datasets
+  nerfdet-prepare arkitscenes --src=/data/arkitscenes/3dod --data_dir=~/tensorflow_datasets     (data/arkitscenes.py)
   nerfdet-prepare synthetic --config=synthetic
   nerfdet-prepare capture --transforms=my_room/transforms.json --out=captures/my_room    (data/capture_import.py)
   python -m nerfdet_jax.data.prepare synthetic --config=configs/synthetic.py:tiny --config.data.root=/tmp/rooms
@@ -22,11 +23,12 @@ from nerfdet_jax import cli
 
 _CONFIG = cli.define_config_file(
     'config', 'synthetic', 'A config by name or path[:variant,...] (synthetic: uses config.data).', lock_config=True)
-_SRC = flags.DEFINE_string('src', None, 'scannet: the folder in the ScanNet posed-images layout.')
+_SRC = flags.DEFINE_string('src', None, 'scannet: the folder in the ScanNet posed-images layout; arkitscenes: the '
+                           '3dod folder holding Training/ and Validation/.')
 _DATA_DIR = flags.DEFINE_string('data_dir', None, 'Where the prepared dataset goes (default: config.data.data_dir '
                                 'for synthetic, ~/tensorflow_datasets for scannet).')
 
-_OVERWRITE = flags.DEFINE_bool('overwrite', False, 'scannet: rebuild a dataset that --data_dir already holds from '
+_OVERWRITE = flags.DEFINE_bool('overwrite', False, 'scannet / arkitscenes: rebuild a dataset that --data_dir already holds from '
                                'another source, or from this one before its files changed; capture: replace --out.')
 
 _TRANSFORMS = flags.DEFINE_string('transforms', None, 'capture: a nerfstudio / instant-ngp transforms.json.')
@@ -38,13 +40,13 @@ _FLOOR_HEIGHT = flags.DEFINE_float('floor_height', None, 'capture: the floor\'s 
 _DEPTH_UNIT = flags.DEFINE_float('depth_unit', None, 'capture: metres per stored depth value (default 0.001 for '
                                  '16-bit PNGs, 1 for .npy).')
 
-_USAGE = ('usage: nerfdet-prepare {scannet --src=DIR [--data_dir=DIR] | synthetic [--config=...] | '
-          'capture --transforms=FILE --out=DIR}')
+_USAGE = ('usage: nerfdet-prepare {scannet --src=DIR [--data_dir=DIR] | arkitscenes --src=DIR [--data_dir=DIR] | '
+          'synthetic [--config=...] | capture --transforms=FILE --out=DIR}')
 
 
 def main(argv):
   from nerfdet_jax.data import builders  # pylint: disable=import-outside-toplevel
-  if len(argv) != 2 or argv[1] not in ('scannet', 'synthetic', 'capture'):
+  if len(argv) != 2 or argv[1] not in ('scannet', 'arkitscenes', 'synthetic', 'capture'):
     raise app.UsageError(_USAGE)
   if argv[1] == 'capture':
     from nerfdet_jax.data import capture_import  # pylint: disable=import-outside-toplevel
@@ -63,6 +65,12 @@ def main(argv):
       raise app.UsageError('prepare scannet needs --src=<folder in the ScanNet posed-images layout>.\n' + _USAGE)
     path = builders.prepare_scannet(_SRC.value, _DATA_DIR.value or '~/tensorflow_datasets',
                                     overwrite=_OVERWRITE.value)
+  elif argv[1] == 'arkitscenes':
+    if not _SRC.value:
+      raise app.UsageError('prepare arkitscenes needs --src=<the 3dod folder with Training/ and Validation/>.\n'
+                           + _USAGE)
+    path = builders.prepare_arkitscenes(_SRC.value, _DATA_DIR.value or '~/tensorflow_datasets',
+                                        overwrite=_OVERWRITE.value)
   else:
     config = _CONFIG.value
     if config.data.name != 'synthetic_rooms':
