@@ -442,3 +442,63 @@ def test_training_evaluation_logs_the_box_overlay(runs, tmp_path):
   assert np.any(np.all(decoded == WHITE, axis=-1))
   palette = np.array(visualize.PALETTE)
   assert np.any(np.all(decoded[..., None, :] == palette[None, None], axis=-1))
+
+
+@pytest.mark.slow
+def test_oriented_model_visualize_and_scene_on_an_arkitscenes_video(tmp_path):
+  """An ARKitScenes-config model (oriented head): `eval.py --visualize` on the prepared fixture and `--scene` on one
+  of its videos give [K, 7] boxes, drawn as turned wireframes in the PLY (its vertices are `box_corners` of the
+  yawed boxes) and the pictures; both roads detect alike."""
+  fixture = os.path.join(REPO, 'tests', 'data', 'arkitscenes_mini')
+  config = config_utils.load_config('configs/arkitscenes.py', {
+      'data.data_dir': str(tmp_path / 'tfds'), 'data.eval_n_images': 5, 'data.eval_target_views': 0,
+      'data.train_n_images': 5, 'data.train_target_views': 1, 'runtime.worker_count': 0,
+      'model.backbone.depth': 18, 'model.backbone.frozen_stages': -1, 'model.fpn_channels': 16,
+      'model.neck_channels': 16, 'model.n_voxels': (16, 16, 8), 'model.voxel_size': (0.4, 0.4, 0.4),
+      'nerf.feature_channels': 8, 'nerf.mlp_width': 32, 'nerf.color_width': 16, 'head.nms_pre': 100,
+      'head.max_outputs': 30, 'eval.visualize_score_thr': 0.0, 'data.val_split': 'validation'})
+  builders.prepare_arkitscenes(fixture, str(tmp_path / 'tfds'))
+  model = train_lib.create_model(config)
+  variables = jax.device_get(train_lib.init_variables(config, model))
+  variables['params']['head']['cls_conv']['bias'] = variables['params']['head']['cls_conv']['bias'] + 4.0
+  # Turned boxes out of the untrained head: its yaw channel's weights scaled up (the regression has no bias).
+  kernel = np.array(variables['params']['head']['reg_conv']['kernel'])
+  kernel[..., 6] *= 300.0
+  variables['params']['head']['reg_conv']['kernel'] = kernel
+  workdir = tmp_path / 'run'
+  ckpt_lib.write_config(str(workdir), config)
+  checkpointer = ocp.StandardCheckpointer()
+  checkpointer.save(str(workdir / 'checkpoints' / '0' / 'state'), dict(variables, step=0))
+  checkpointer.wait_until_finished()
+  checkpointer.close()
+  evaluated, captured = tmp_path / 'eval', tmp_path / 'capture'
+  _eval(f'--ckpt={workdir}', '--visualize=1', f'--out={evaluated}')
+  # The validation video as a capture folder (jpg frames, camera-to-world poses, intrinsic.txt), for --scene.
+  from nerfdet_jax.data import arkitscenes  # pylint: disable=import-outside-toplevel
+  record = arkitscenes.read_video(os.path.join(fixture, 'Validation', '41000002'))
+  folder = tmp_path / 'my arkit capture'
+  os.makedirs(folder)
+  for k, (frame, pose) in enumerate(zip(record.frames, record.cam2world)):
+    image = cv2.imdecode(np.frombuffer(frame, np.uint8), cv2.IMREAD_COLOR)
+    cv2.imwrite(str(folder / f'{k:05d}.jpg'), image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    np.savetxt(folder / f'{k:05d}.txt', pose)
+  intrinsic = np.eye(4)
+  intrinsic[:3, :3] = record.intrinsics
+  np.savetxt(folder / 'intrinsic.txt', intrinsic)
+  result = _eval(f'--ckpt={workdir}', f'--scene={folder}', '--center_grid=cameras', f'--out={captured}')
+  assert 'my arkit capture: 30 detections' in result.stdout
+  for out in (evaluated, captured):
+    [prediction] = json.loads((out / 'predictions.json').read_text())
+    boxes = np.asarray(prediction['boxes'])
+    assert boxes.shape == (30, 7) and np.std(boxes[:, 6]) > 0.05
+    scene = prediction['scene_id']
+    comments, vertices, _, edges = _read_ply(out / 'visualize' / f'{scene}_boxes.ply')
+    count, gt_count = (int(w) for w in comments[0].split(': ')[1].split()[::3][:2])
+    assert count == 30 and len(edges) == 12 * (count + gt_count)
+    np.testing.assert_allclose(vertices[:8 * count].reshape(-1, 8, 3), visualize.box_corners(boxes), atol=2e-5)
+    assert _rgb(out / 'visualize' / f'{scene}_bev.png').ndim == 3
+  # The dataset road draws the video's ground truth, turned as well.
+  _, vertices, _, _ = _read_ply(evaluated / 'visualize' / '41000002_boxes.ply')
+  gt = np.concatenate([record.boxes, record.box_yaws[:, None]], 1)
+  np.testing.assert_allclose(vertices[8 * 30:8 * (30 + len(gt))].reshape(-1, 8, 3), visualize.box_corners(gt),
+                             atol=2e-5)
