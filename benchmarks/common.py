@@ -284,7 +284,10 @@ def scene_batch(config, seed: int = 0, num_scenes: int = 1, source_views: int | 
   n_boxes = min(8, d.max_boxes)
   sizes = rng.uniform(0.4, 1.6, (num_scenes, n_boxes, 3))
   centers = center + rng.uniform(-0.3, 0.3, (num_scenes, n_boxes, 3)) * extent
-  batch['boxes'][:, :n_boxes] = np.concatenate([centers, sizes], axis=-1)
+  boxes = np.concatenate([centers, sizes], axis=-1)
+  if batch['boxes'].shape[-1] == 7:                  # an oriented head: turned boxes
+    boxes = np.concatenate([boxes, rng.uniform(-np.pi, np.pi, (num_scenes, n_boxes, 1))], axis=-1)
+  batch['boxes'][:, :n_boxes] = boxes
   batch['labels'][:, :n_boxes] = rng.integers(0, len(config.data.class_names), (num_scenes, n_boxes))
   batch['box_mask'][:, :n_boxes] = True
   return batch

@@ -15,7 +15,9 @@ Components (each forward 'fwd' and forward + gradients 'fwd_bwd', as the trainin
              sources, G-MLP + C-MLP, volume rendering, photometric loss; gradients w.r.t. the G-MLP parameters and
              the mapped features
   neck_head  3D neck (train-mode BatchNorm) + head + target assignment + head losses on one scene; gradients
-             w.r.t. the neck and head parameters and the input volume
+             w.r.t. the neck and head parameters and the input volume (oriented with head.oriented)
+  decode     eval_lib.detect_scene on one scene's head outputs: top nms_pre per level, decoding, class-aware NMS
+             to head.max_outputs (axis-aligned, or oriented with head.oriented; head.multilabel_nms); 'fwd' only
   step       train_lib.make_train_step on one device (scenes_per_device = 1, state donated): mode 'step' only
 
 Every record carries the median / min / max of --repeats timed runs after --warmup, the compile time, the compiled
@@ -48,7 +50,7 @@ from nerfdet_jax.models import neck3d  # noqa: E402
 from nerfdet_jax.models import nerfdet  # noqa: E402
 from nerfdet_jax.models import resnet  # noqa: E402
 
-COMPONENTS = ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'step')
+COMPONENTS = ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'decode', 'step')
 
 
 def _load_config(spec: str, dtype: str | None, conv_impl: str | None, views: int | None):
@@ -215,7 +217,7 @@ def neck_head_case(config, rng):
   neck = neck3d.FastIndoorImVoxelNeck(out_channels=m.neck_channels, n_blocks=tuple(m.neck_blocks),
                                       conv_impl=m.conv3d_impl, dtype=dtype)
   head = head_lib.ImVoxelHead(n_classes=len(config.data.class_names), n_levels=len(m.neck_blocks),
-                              conv_impl=m.conv3d_impl, dtype=dtype)
+                              oriented=bool(config.head.oriented), conv_impl=m.conv3d_impl, dtype=dtype)
   volume = _random(rng, (1,) + tuple(m.n_voxels) + (m.fpn_channels,))
   # Every voxel seen (the count only masks locations in the losses).
   count = jnp.full((1,) + tuple(m.n_voxels), 3.0)
@@ -244,8 +246,29 @@ def neck_head_case(config, rng):
   return (forward, args), (forward_backward, args)
 
 
+def decode_case(config, rng):
+  """Head outputs with scores spread over (0.001, 0.5) at every location, so NMS has work at every step."""
+  from nerfdet_jax import eval_lib  # pylint: disable=import-outside-toplevel
+  m, h = config.model, config.head
+  n_classes, n_reg = len(config.data.class_names), 7 if h.oriented else 6
+  shapes = [tuple(v // 2 ** level for v in m.n_voxels) for level in range(len(m.neck_blocks))]
+  outputs = {'cls': [_random(rng, s + (n_classes,), 1.5) - 3.0 for s in shapes],
+             'ctr': [_random(rng, s) for s in shapes],
+             'reg': [jnp.concatenate([jnp.exp(_random(rng, s + (6,), 0.3)) * 0.4]
+                                     + ([_random(rng, s + (1,), 2.0)] if h.oriented else []), axis=-1)
+                     for s in shapes],
+             'count': jnp.full(tuple(m.n_voxels), 3.0)}
+  assert outputs['reg'][0].shape[-1] == n_reg
+  origin = jnp.asarray(config.data.origin, jnp.float32)
+
+  def forward(outputs, origin):
+    return eval_lib.detect_scene(outputs, origin, config)
+
+  return (forward, (outputs, origin)), None
+
+
 CASES = {'backbone': backbone_case, 'lifting': lifting_case, 'opacity': opacity_case, 'nerf': nerf_case,
-         'neck_head': neck_head_case}
+         'neck_head': neck_head_case, 'decode': decode_case}
 
 
 def step_record(config, repeats, warmup, analyse_only=False):
@@ -313,7 +336,7 @@ def main():
     return
   rng = np.random.default_rng(0)
   cases = dict(zip(('fwd', 'fwd_bwd'), CASES[args.component](config, rng)))
-  for mode in [m for m in args.modes.split(',') if m]:
+  for mode in [m for m in args.modes.split(',') if m and cases.get(m) is not None]:
     fn, fn_args = cases[mode]
     if args.analyse_only:
       _, compile_s, memory, flops = common.compile_ahead(fn, fn_args)

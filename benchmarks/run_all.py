@@ -56,6 +56,9 @@ def plan(quick: bool) -> list[dict]:
   # bfloat16 against float32, side by side at the synthetic sizes (the component and the whole step).
   runs += [dict(component=c, config=SYNTHETIC, dtype=t) for c in ('backbone', 'neck_head')
            for t in ('float32', 'bfloat16')]
+  # Decoding + NMS: axis-aligned against oriented (best class / every class score) at both configs' sizes.
+  runs += [dict(component='decode', config=c) for c in (SCANNET, 'configs/arkitscenes.py', SYNTHETIC,
+                                                                     SYNTHETIC + ':oriented')]
   runs += [dict(component='step', config=SCANNET)]
   runs += [dict(component='step', config=SYNTHETIC), dict(component='step', config=SYNTHETIC, dtype='bfloat16')]
   return runs
