@@ -29,7 +29,7 @@ from nerfdet_jax.data import transforms
 
 class Detections(NamedTuple):
   """The detections of one scene, by decreasing score: boxes [K, 6] (centre, size; world metres, the frame of
-  cam2world), scores [K], labels [K] (indices into class_names), names [K] (their class names), origin [3] (the
+  cam2world; [K, 7] with the yaw for a model with an oriented head), scores [K], labels [K] (indices into class_names), names [K] (their class names), origin [3] (the
   voxel grid's centre used)."""
   boxes: np.ndarray
   scores: np.ndarray
