@@ -12,11 +12,10 @@ reader must skip; one `.pincam` named 1 ms off its frame); uint16 millimetre dep
 outside the taxonomy).
 """
 
+import argparse
 import json
 import os
 
-from absl import app
-from absl import flags
 import cv2
 import numpy as np
 
@@ -100,13 +99,12 @@ def write_fixture(root: str) -> None:
                                                   for i, (v, fold, _) in enumerate(VIDEOS)))
 
 
-_OUT = flags.DEFINE_string('out', 'tests/data/arkitscenes_mini', 'Where to write the fixture.')
-
-
-def main(argv):
-  del argv
-  write_fixture(_OUT.value)
+def main():
+  # argparse, not absl flags: the tests import this module beside modules that define absl flags.
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument('--out', default='tests/data/arkitscenes_mini', help='Where to write the fixture.')
+  write_fixture(parser.parse_args().out)
 
 
 if __name__ == '__main__':
-  app.run(main)
+  main()
