@@ -12,6 +12,7 @@ mmdetection3d's.
 
 from collections.abc import Mapping, Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -33,8 +34,7 @@ def _box_iou_3d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
   """3D IoU. boxes_a: [N, 6 or 7], boxes_b: [M, 6 or 7] centre + size (+ yaw) -> [N, M] float64; axis-aligned in
   float64 when every yaw is 0 (or absent), else the oriented IoU (bird's-eye polygon intersection x z overlap)."""
   if np.any(boxes_a[:, 6:7] != 0) or np.any(boxes_b[:, 6:7] != 0):
-    return np.asarray(boxes_lib.oriented_iou(jnp.asarray(boxes_a, jnp.float32), jnp.asarray(boxes_b, jnp.float32)),
-                      np.float64)
+    return _oriented_iou_host(boxes_a, boxes_b)
   lo_a = boxes_a[:, None, :3] - boxes_a[:, None, 3:6] / 2
   hi_a = boxes_a[:, None, :3] + boxes_a[:, None, 3:6] / 2
   lo_b = boxes_b[None, :, :3] - boxes_b[None, :, 3:6] / 2
@@ -44,6 +44,24 @@ def _box_iou_3d(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
   volume_a = np.prod(boxes_a[:, 3:6], axis=-1)[:, None]
   volume_b = np.prod(boxes_b[:, 3:6], axis=-1)[None, :]
   return intersection / np.maximum(volume_a + volume_b - intersection, _UNION_EPS)
+
+
+@jax.jit
+def _oriented_iou_jit(a, b):
+  return boxes_lib.oriented_iou(a, b)
+
+
+def _bucket(n: int) -> int:
+  return max(8, 1 << (max(n, 1) - 1).bit_length())
+
+
+def _oriented_iou_host(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
+  """`boxes.oriented_iou` of [N, 7] and [M, 7] host arrays -> [N, M] float64. Both are padded to a power of two (at
+  least 8) with unit boxes far away, so the compiled program is reused across scenes and classes instead of being
+  built for every (N, M) (op-by-op dispatch compiles each operation per shape: minutes over an evaluation)."""
+  pad = lambda x: np.concatenate([x, np.tile([[1e6, 1e6, 0, 1, 1, 1, 0]], (_bucket(len(x)) - len(x), 1))])
+  iou = _oriented_iou_jit(jnp.asarray(pad(boxes_a[:, :7]), jnp.float32), jnp.asarray(pad(boxes_b[:, :7]), jnp.float32))
+  return np.asarray(iou, np.float64)[:len(boxes_a), :len(boxes_b)]
 
 
 def _parse_boxes(boxes, what: str) -> np.ndarray:
