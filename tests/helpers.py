@@ -8,3 +8,13 @@ from nerfdet_jax import geometry
 def look_at(eye, target, dtype=np.float64) -> np.ndarray:
   """world2cam [4, 4] of an OpenCV camera at `eye` looking at `target`, world z up."""
   return np.linalg.inv(geometry.look_at(eye, target)).astype(dtype)
+
+
+def rotation_3d_in_axis_z_old(points, angles):
+  """mmdetection3d 0.x `rotation_3d_in_axis(points [B, N, 3], angles [B], axis=2)`, line by line (numpy): the
+  rotation of the original's oriented head (clockwise for a positive angle)."""
+  rot_sin, rot_cos = np.sin(angles), np.cos(angles)
+  ones, zeros = np.ones_like(rot_cos), np.zeros_like(rot_cos)
+  rot_mat_t = np.stack([np.stack([rot_cos, -rot_sin, zeros]), np.stack([rot_sin, rot_cos, zeros]),
+                        np.stack([zeros, zeros, ones])])
+  return np.einsum('aij,jka->aik', points, rot_mat_t)

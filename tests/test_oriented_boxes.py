@@ -9,6 +9,7 @@ import pytest
 from jax.test_util import check_grads
 
 from nerfdet_jax import boxes as boxes_lib
+from tests import helpers
 
 
 # ------------------------------------------------------------------ an independent computation, plain python
@@ -187,20 +188,11 @@ def test_oriented_nms_with_zero_yaw_is_the_axis_aligned_nms():
 # ------------------------------------------------------------------ decoding
 
 
-def _rotation_3d_in_axis_z_old(points, angles):
-  """mmdetection3d 0.x `rotation_3d_in_axis(points, angles, axis=2)`, line by line (numpy)."""
-  rot_sin, rot_cos = np.sin(angles), np.cos(angles)
-  ones, zeros = np.ones_like(rot_cos), np.zeros_like(rot_cos)
-  rot_mat_t = np.stack([np.stack([rot_cos, -rot_sin, zeros]), np.stack([rot_sin, rot_cos, zeros]),
-                        np.stack([zeros, zeros, ones])])
-  return np.einsum('aij,jka->aik', points, rot_mat_t)
-
-
 def _bbox_pred_to_bbox_original(points, bbox_pred):
   """The original's oriented `_bbox_pred_to_bbox`, line by line, in its own (0.x) yaw."""
   shift = np.stack(((bbox_pred[:, 1] - bbox_pred[:, 0]) / 2, (bbox_pred[:, 3] - bbox_pred[:, 2]) / 2,
                     (bbox_pred[:, 5] - bbox_pred[:, 4]) / 2), axis=-1).reshape(-1, 1, 3)
-  shift = _rotation_3d_in_axis_z_old(shift, bbox_pred[:, 6])[:, 0, :]
+  shift = helpers.rotation_3d_in_axis_z_old(shift, bbox_pred[:, 6])[:, 0, :]
   center = points + shift
   size = np.stack((bbox_pred[:, 0] + bbox_pred[:, 1], bbox_pred[:, 2] + bbox_pred[:, 3],
                    bbox_pred[:, 4] + bbox_pred[:, 5]), axis=-1)

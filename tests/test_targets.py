@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from nerfdet_jax import boxes as boxes_lib
+from tests import helpers
 from nerfdet_jax import targets
 
 N_VOXELS = (40, 40, 16)
@@ -92,6 +93,31 @@ def test_level_valid_masks_half_rounds_to_invalid():
     np.testing.assert_array_equal(mask, _round_half_even_nonzero(_torch_trilinear(count, mask.shape)))
 
 
+def _reference_centerness(d):
+  with np.errstate(invalid='ignore', divide='ignore'):
+    value = (np.minimum(d[..., 0], d[..., 1]) / np.maximum(d[..., 0], d[..., 1])
+             * np.minimum(d[..., 2], d[..., 3]) / np.maximum(d[..., 2], d[..., 3])
+             * np.minimum(d[..., 4], d[..., 5]) / np.maximum(d[..., 4], d[..., 5]))
+    return np.sqrt(value)
+
+
+def _reference_choice(dists, volumes, scales, n_levels, limit, topk):
+  """The original's conditions 1-3 and the smallest volume (`get_targets`, both heads alike), line by line:
+  dists [N, B, 6+] face distances -> (chosen box [N], assigned [N], level of each box [B])."""
+  inside = dists[..., :6].min(-1) > 0
+  per_scale = np.stack([inside[scales == i].sum(0) for i in range(n_levels)])
+  lower = per_scale < limit
+  extra = np.arange(n_levels, 0, -1)[:, None]
+  lower_index = np.maximum(np.argmax(lower.astype(int) * extra, axis=0) - 1, 0)
+  best = np.where(np.all(~lower, axis=0), n_levels - 1, lower_index)
+  on_best = best[None, :] == scales[:, None]
+  ctr = np.where(inside & on_best, _reference_centerness(dists), np.float32(-1))
+  top = -np.sort(-ctr, axis=0)[topk]
+  keep = ctr > top[None]
+  vol = np.where(inside & on_best & keep, volumes, np.float32(1e8))
+  return vol.argmin(1), vol.min(1) != 1e8, best
+
+
 def _reference_assign(points, box_array, labels, limit=27, topk=18):
   """A line-by-line numpy transcription of the original's `get_targets` (float32, [N, B, 6] distances)."""
   level_points = [np.asarray(p, np.float32).reshape(-1, 3) for p in points]
@@ -104,30 +130,11 @@ def _reference_assign(points, box_array, labels, limit=27, topk=18):
   dists = np.stack([ep[..., 0] - gt[..., 0] + gt[..., 3] / 2, gt[..., 0] + gt[..., 3] / 2 - ep[..., 0],
                     ep[..., 1] - gt[..., 1] + gt[..., 4] / 2, gt[..., 1] + gt[..., 4] / 2 - ep[..., 1],
                     ep[..., 2] - gt[..., 2] + gt[..., 5] / 2, gt[..., 2] + gt[..., 5] / 2 - ep[..., 2]], -1)
-  inside = dists.min(-1) > 0
-  per_scale = np.stack([inside[scales == i].sum(0) for i in range(len(points))])
-  lower = per_scale < limit
-  extra = np.arange(len(points), 0, -1)[:, None]
-  lower_index = np.maximum(np.argmax(lower.astype(int) * extra, axis=0) - 1, 0)
-  best = np.where(np.all(~lower, axis=0), len(points) - 1, lower_index)
-  on_best = best[None, :] == scales[:, None]
-
-  def centerness(d):
-    with np.errstate(invalid='ignore', divide='ignore'):
-      value = (np.minimum(d[..., 0], d[..., 1]) / np.maximum(d[..., 0], d[..., 1])
-               * np.minimum(d[..., 2], d[..., 3]) / np.maximum(d[..., 2], d[..., 3])
-               * np.minimum(d[..., 4], d[..., 5]) / np.maximum(d[..., 4], d[..., 5]))
-      return np.sqrt(value)
-
-  ctr = np.where(inside & on_best, centerness(dists), np.float32(-1))
-  top = -np.sort(-ctr, axis=0)[topk]
-  keep = ctr > top[None]
-  vol = np.where(inside & on_best & keep, volumes, np.float32(1e8))
-  index = vol.argmin(1)
-  assigned = vol.min(1) != 1e8
+  index, assigned, best = _reference_choice(dists, volumes, scales, len(points), limit, topk)
   chosen = dists[np.arange(n_points), index]
   box_targets = np.concatenate([pts - chosen[:, 0::2], pts + chosen[:, 1::2]], 1)
-  return {'labels': np.where(assigned, labels[index], -1), 'centerness': np.where(assigned, centerness(chosen), 0),
+  return {'labels': np.where(assigned, labels[index], -1),
+          'centerness': np.where(assigned, _reference_centerness(chosen), 0),
           'box_targets': np.where(assigned[:, None], box_targets, 0), 'level_of_box': best}
 
 
@@ -233,15 +240,6 @@ def test_matches_reference_on_random_scenes():
     assert len(set(result['level_of_box'])) == 3 and (result['labels'] >= 0).sum() > topk * num // 2
 
 
-def _rotation_3d_in_axis_z_old(points, angles):
-  """mmdetection3d 0.x `rotation_3d_in_axis(points [B, N, 3], angles [B], axis=2)`, line by line (numpy)."""
-  rot_sin, rot_cos = np.sin(angles), np.cos(angles)
-  ones, zeros = np.ones_like(rot_cos), np.zeros_like(rot_cos)
-  rot_mat_t = np.stack([np.stack([rot_cos, -rot_sin, zeros]), np.stack([rot_sin, rot_cos, zeros]),
-                        np.stack([zeros, zeros, ones])])
-  return np.einsum('aij,jka->aik', points, rot_mat_t)
-
-
 def _reference_assign_oriented(points, box_array, labels, limit=27, topk=18):
   """The original's `SunRgbdImVoxelHeadV2.get_targets`, line by line in numpy (float32), in its own (0.x) yaw:
   the caller passes the boxes with their yaw negated."""
@@ -253,35 +251,16 @@ def _reference_assign_oriented(points, box_array, labels, limit=27, topk=18):
   gt = np.broadcast_to(box_array.astype(np.float32)[None], (n_points, n_boxes, 7))
   ep = np.broadcast_to(pts[:, None], (n_points, n_boxes, 3))
   shift = np.stack((ep[..., 0] - gt[..., 0], ep[..., 1] - gt[..., 1], ep[..., 2] - gt[..., 2]), -1)
-  shift = _rotation_3d_in_axis_z_old(shift.transpose(1, 0, 2), -gt[0, :, 6]).transpose(1, 0, 2)
+  shift = helpers.rotation_3d_in_axis_z_old(shift.transpose(1, 0, 2), -gt[0, :, 6]).transpose(1, 0, 2)
   centers = gt[..., :3] + shift
   dists = np.stack([centers[..., 0] - gt[..., 0] + gt[..., 3] / 2, gt[..., 0] + gt[..., 3] / 2 - centers[..., 0],
                     centers[..., 1] - gt[..., 1] + gt[..., 4] / 2, gt[..., 1] + gt[..., 4] / 2 - centers[..., 1],
                     centers[..., 2] - gt[..., 2] + gt[..., 5] / 2, gt[..., 2] + gt[..., 5] / 2 - centers[..., 2]],
                    -1)
-  inside = dists.min(-1) > 0
-  per_scale = np.stack([inside[scales == i].sum(0) for i in range(len(points))])
-  lower = per_scale < limit
-  extra = np.arange(len(points), 0, -1)[:, None]
-  lower_index = np.maximum(np.argmax(lower.astype(int) * extra, axis=0) - 1, 0)
-  best = np.where(np.all(~lower, axis=0), len(points) - 1, lower_index)
-  on_best = best[None, :] == scales[:, None]
-
-  def centerness(d):
-    with np.errstate(invalid='ignore', divide='ignore'):
-      value = (np.minimum(d[..., 0], d[..., 1]) / np.maximum(d[..., 0], d[..., 1])
-               * np.minimum(d[..., 2], d[..., 3]) / np.maximum(d[..., 2], d[..., 3])
-               * np.minimum(d[..., 4], d[..., 5]) / np.maximum(d[..., 4], d[..., 5]))
-      return np.sqrt(value)
-
-  ctr = np.where(inside & on_best, centerness(dists), np.float32(-1))
-  top = -np.sort(-ctr, axis=0)[topk]
-  keep = ctr > top[None]
-  vol = np.where(inside & on_best & keep, volumes, np.float32(1e8))
-  index = vol.argmin(1)
-  assigned = vol.min(1) != 1e8
+  index, assigned, best = _reference_choice(dists, volumes, scales, len(points), limit, topk)
   chosen = dists[np.arange(n_points), index]
-  return {'labels': np.where(assigned, labels[index], -1), 'centerness': np.where(assigned, centerness(chosen), 0),
+  return {'labels': np.where(assigned, labels[index], -1),
+          'centerness': np.where(assigned, _reference_centerness(chosen), 0),
           'box_targets': np.where(assigned[:, None], gt[np.arange(n_points), index], 0), 'level_of_box': best}
 
 

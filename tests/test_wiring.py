@@ -208,6 +208,17 @@ def test_nerf_targets_come_from_the_held_out_views(root):
   assert np.mean(np.abs(from_source - want)) > 0.02
 
 
+def _per_level(points, cls, ctr, reg):
+  """Flat [N, ...] head outputs split into the levels' [X, Y, Z, ...] arrays."""
+  outputs, start = {'cls': [], 'ctr': [], 'reg': []}, 0
+  for p in points:
+    size = int(np.prod(p.shape[:3]))
+    for key, value in (('cls', cls), ('ctr', ctr), ('reg', reg)):
+      outputs[key].append(value[start:start + size].reshape(p.shape[:3] + value.shape[1:]))
+    start += size
+  return outputs
+
+
 def _perfect_outputs(config, origin, boxes, labels, box_mask):
   """Head outputs that predict exactly the assigned targets: large logits at positives, exact face distances."""
   m = config.model
@@ -222,15 +233,7 @@ def _perfect_outputs(config, origin, boxes, labels, box_mask):
   corners = assigned['box_targets']
   reg = jnp.stack([flat[:, 0] - corners[:, 0], corners[:, 3] - flat[:, 0], flat[:, 1] - corners[:, 1],
                    corners[:, 4] - flat[:, 1], flat[:, 2] - corners[:, 2], corners[:, 5] - flat[:, 2]], -1)
-  reg = jnp.where(positive[:, None], reg, 0.1)
-  outputs, start = {'cls': [], 'ctr': [], 'reg': []}, 0
-  for p in points:
-    size = int(np.prod(p.shape[:3]))
-    outputs['cls'].append(cls[start:start + size].reshape(p.shape[:3] + (n_classes,)))
-    outputs['ctr'].append(ctr[start:start + size].reshape(p.shape[:3]))
-    outputs['reg'].append(reg[start:start + size].reshape(p.shape[:3] + (6,)))
-    start += size
-  return outputs, assigned
+  return _per_level(points, cls, ctr, jnp.where(positive[:, None], reg, 0.1)), assigned
 
 
 def test_perfect_head_outputs_score_map_one_on_every_level(root):
@@ -273,15 +276,7 @@ def _perfect_oriented_outputs(config, origin, boxes, labels, box_mask):
   half = box[:, 3:6] / 2
   reg = jnp.stack([local[:, 0] + half[:, 0], half[:, 0] - local[:, 0], local[:, 1] + half[:, 1],
                    half[:, 1] - local[:, 1], local[:, 2] + half[:, 2], half[:, 2] - local[:, 2], yaw], -1)
-  reg = jnp.where(positive[:, None], reg, 0.1)
-  outputs, start = {'cls': [], 'ctr': [], 'reg': []}, 0
-  for p in points:
-    size = int(np.prod(p.shape[:3]))
-    outputs['cls'].append(cls[start:start + size].reshape(p.shape[:3] + (n_classes,)))
-    outputs['ctr'].append(ctr[start:start + size].reshape(p.shape[:3]))
-    outputs['reg'].append(reg[start:start + size].reshape(p.shape[:3] + (7,)))
-    start += size
-  return outputs, assigned
+  return _per_level(points, cls, ctr, jnp.where(positive[:, None], reg, 0.1)), assigned
 
 
 def test_perfect_oriented_head_outputs_score_map_one_on_every_level(root):

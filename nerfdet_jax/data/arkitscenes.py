@@ -39,7 +39,6 @@ What this reader adds, so that a video meets the project's conventions (docs/con
 import collections
 import csv
 import glob
-import hashlib
 import json
 import logging
 import os
@@ -253,17 +252,8 @@ def list_videos(root: str) -> dict[str, list[tuple[str, str]]]:
 
 
 def source_fingerprint(root: str) -> dict:
-  """The number of files, their total size and a SHA-256 of their relative paths, sizes and times under root."""
-  digest = hashlib.sha256()
-  files = total = 0
-  for folder, dirs, names in os.walk(root):
-    dirs.sort()
-    for name in sorted(names):
-      path = os.path.join(folder, name)
-      stat = os.stat(path)
-      digest.update(f'{os.path.relpath(path, root)}\0{stat.st_size}\0{stat.st_mtime_ns}\n'.encode())
-      files, total = files + 1, total + stat.st_size
-  return {'files': files, 'bytes': total, 'sha256': digest.hexdigest()}
+  """The number of files under root, their total size and a SHA-256 of their relative paths, sizes and times."""
+  return scannet.files_fingerprint(root)
 
 
 def _pincam_for(folder: str, video_id: str, stamp: float) -> str | None:

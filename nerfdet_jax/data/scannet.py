@@ -131,12 +131,17 @@ def list_scenes(root: str, split: str) -> list[str]:
 
 
 def source_fingerprint(root: str) -> dict:
-  """What a preparation read from `root`: the number of files, their total size and a SHA-256 of every file's
-  relative path, size and modification time under posed_images/, scannet_instance_data/ and meta_data/
-  (no file is read: a few seconds for the whole of ScanNet)."""
+  """What a preparation read from `root`: `files_fingerprint` of posed_images/, scannet_instance_data/ and
+  meta_data/ (no file is read: a few seconds for the whole of ScanNet)."""
+  return files_fingerprint(root, ('posed_images', 'scannet_instance_data', 'meta_data'))
+
+
+def files_fingerprint(root: str, tops: Sequence[str] = ('',)) -> dict:
+  """The number of files under root/<top> for each top, their total size and a SHA-256 of every file's path
+  relative to root, size and modification time."""
   digest = hashlib.sha256()
   files = total = 0
-  for top in ('posed_images', 'scannet_instance_data', 'meta_data'):
+  for top in tops:
     for folder, dirs, names in os.walk(os.path.join(root, top)):
       dirs.sort()
       for name in sorted(names):
