@@ -96,7 +96,11 @@ def test_only_reruns_the_named_components_and_keeps_the_others(tmp_path, monkeyp
 @pytest.mark.parametrize('quick', [True, False])
 def test_plan_covers_the_issue_sizes(quick):
   specs = run_all.plan(quick)
-  assert {s['component'] for s in specs} == {'backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'step'}
+  components = {'backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'step'}
+  assert {s['component'] for s in specs} == (components if quick else components | {'decode'})
   if not quick:
+    # Decoding: axis-aligned and oriented at both the ScanNet-scale and synthetic sizes.
+    assert sorted(s['config'] for s in specs if s['component'] == 'decode') == sorted(
+        ['configs/scannet.py', 'configs/arkitscenes.py', 'configs/synthetic.py', 'configs/synthetic.py:oriented'])
     for component in ('lifting', 'nerf'):
       assert sorted(s['views'] for s in specs if s['component'] == component) == [20, 40, 100, 200]

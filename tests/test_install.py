@@ -78,4 +78,4 @@ def test_console_scripts_train_evaluate_and_export_by_config_name(venv):
   unknown = subprocess.run([str(bin_dir / 'nerfdet-train'), '--config=scanet'], cwd=base, env=env,
                            capture_output=True, text=True, timeout=300)
   assert unknown.returncode == 2
-  assert "'scanet' is neither a config file nor a packaged config (scannet, synthetic)" in unknown.stderr
+  assert "'scanet' is neither a config file nor a packaged config (arkitscenes, scannet, synthetic)" in unknown.stderr
