@@ -180,7 +180,8 @@ def decode_detections(cls_logits: Sequence[Array], ctr_logits: Sequence[Array], 
       oriented IoU (`oriented_nms`), boxes [M, 7] out.
     multilabel: every (location, class) pair is a candidate with that class's score, as mmdetection3d's
       `box3d_multiclass_nms` (the original's oriented head) instead of each location's best class only (its
-      axis-aligned head): N x K candidates (N the kept locations of all levels), so NMS costs K times more.
+      axis-aligned head): N x K candidates (N the kept locations of all levels); a step's IoU row is computed
+      once per location and shared by its K candidates, so NMS costs about what the best-class NMS does.
 
   Returns:
     dict with boxes [M, 6] (oriented: [M, 7]) centre + size world metres, scores [M], labels [M] int32 and valid [M] bool, M =

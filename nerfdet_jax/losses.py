@@ -143,15 +143,13 @@ def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array) -> Array:
     scalar float32; the squared error is summed over the 3 channels (the original's per-ray L2); 0 when every
     ray is masked.
   """
-  weight = jnp.asarray(mask, jnp.float32)
   squared = jnp.sum(jnp.square(pred_rgb.astype(jnp.float32) - target_rgb.astype(jnp.float32)), axis=-1)
-  # where, not a product: a non-finite colour on a masked ray must not reach the sum.
-  return jnp.sum(jnp.where(weight > 0, weight * squared, 0.0)) / (jnp.sum(weight) + 1e-6)
+  return masked_mean(squared, mask)
 
 
 def masked_mean(values: Array, mask: Array) -> Array:
-  """sum_r m_r v_r / (sum_r m_r + 1e-6) over [R] values; 0 when every entry is masked (masked values may be
-  non-finite)."""
+  """sum_r m_r v_r / (sum_r m_r + 1e-6) over [R] values; 0 when every entry is masked. A `where`, not a product:
+  a non-finite value at a masked entry never reaches the sum."""
   weight = jnp.asarray(mask, jnp.float32)
   return jnp.sum(jnp.where(weight > 0, weight * values.astype(jnp.float32), 0.0)) / (jnp.sum(weight) + 1e-6)
 
@@ -167,6 +165,4 @@ def depth_loss(pred_depth: Array, target_depth: Array, mask: Array) -> Array:
   Returns:
     scalar float32; 0 when every ray is masked.
   """
-  weight = jnp.asarray(mask, jnp.float32)
-  error = jnp.abs(pred_depth.astype(jnp.float32) - target_depth.astype(jnp.float32))
-  return jnp.sum(jnp.where(weight > 0, weight * error, 0.0)) / (jnp.sum(weight) + 1e-6)
+  return masked_mean(jnp.abs(pred_depth.astype(jnp.float32) - target_depth.astype(jnp.float32)), mask)

@@ -164,9 +164,8 @@ def assign_targets(points: Sequence[Array], boxes: Array, labels: Array, box_mas
   # so that locations on a face fall on the same side of 0.
   if oriented:
     # The offset from the centre in the box's own frame: turned by -yaw about z.
-    offset = [locations[:, None, a] - center[None, :, a] for a in range(3)]
-    cos, sin = jnp.cos(boxes[None, :, 6]), jnp.sin(boxes[None, :, 6])
-    local = [cos * offset[0] + sin * offset[1], cos * offset[1] - sin * offset[0], offset[2]]
+    offset = locations[:, None, :] - center[None, :, :]
+    local = jnp.moveaxis(boxes_lib.rotate_z(offset, -boxes[None, :, 6]), -1, 0)
     lows = [local[a] + size[None, :, a] / 2 for a in range(3)]
     highs = [size[None, :, a] / 2 - local[a] for a in range(3)]
   else:
