@@ -432,10 +432,9 @@ def surface_distance(room: Room, points: np.ndarray) -> tuple[np.ndarray, np.nda
   for lo, hi, k in zip(room.part_lo, room.part_hi, room.part_object):
     local = points
     if yaws[k] != 0:     # a turned object: the points in its own frame (distances are unchanged by the turn)
-      c, s = np.cos(yaws[k]), np.sin(yaws[k])
       offset = points[:, :2] - room.boxes[k, :2]
-      local = np.concatenate([np.stack([c * offset[:, 0] + s * offset[:, 1], c * offset[:, 1] - s * offset[:, 0]],
-                                       -1) + room.boxes[k, :2], points[:, 2:]], axis=1)
+      turned = _turn_xy([offset[:, 0], offset[:, 1]], -yaws[k], np.float64)
+      local = np.concatenate([np.stack(turned, -1) + room.boxes[k, :2], points[:, 2:]], axis=1)
     gap = np.maximum(np.maximum(lo - local, local - hi), 0.0)
     outside = np.linalg.norm(gap, axis=-1)
     within = np.all((local >= lo) & (local <= hi), axis=-1)
@@ -663,7 +662,7 @@ def render_view(room: Room, cam2world: np.ndarray, intrinsics: np.ndarray | None
   # World directions with camera-z component 1, so the ray parameter is camera depth.
   dirs = [rot[a, 0] * x_cam + rot[a, 1] * y_cam + rot[a, 2] for a in range(3)]
   # Components that round to ~0 keep their sign, so that the exit-plane choice below agrees with 1 / d.
-  dirs = [np.where(np.abs(d) < 1e-12, np.copysign(np.float32(1e-12), d), d) for d in dirs]
+  dirs = [_away_from_zero(d) for d in dirs]
   inv_dir = [np.float32(1) / d for d in dirs]
 
   # The camera is inside the room: the visible room face is where the ray leaves it.
@@ -688,23 +687,25 @@ def render_view(room: Room, cam2world: np.ndarray, intrinsics: np.ndarray | None
     lo, hi = part_lo[part_ids], part_hi[part_ids]
     obj_lo, obj_hi = lo.min(0), hi.max(0)
     turned = yaws[k] != 0
-    if turned:
-      k_origin, k_dirs = _to_object_frame(origin, dirs, room.boxes[k, :2], yaws[k])
-      k_inv = [np.float32(1) / d for d in k_dirs]
-      world_lo, world_hi = _turned_extent(obj_lo, obj_hi, room.boxes[k, :2], yaws[k])
-    else:
-      k_origin, k_inv = origin, inv_dir
-      world_lo, world_hi = obj_lo, obj_hi
+    world_lo, world_hi = (_turned_extent(obj_lo, obj_hi, room.boxes[k, :2], yaws[k]) if turned else
+                          (obj_lo, obj_hi))
     rays = _rays_in_projected_box(world_lo, world_hi, world2cam, intrinsics, height, width)
     if rays is None:
       rays = np.arange(num_rays)
     if rays.size == 0:
       continue
-    near, far, _ = _slab(k_origin, [d[rays] for d in k_inv], obj_lo, obj_hi)
-    rays = rays[(near <= far) & (far > 0) & (near < t[rays])]
+    # The rays of the projected box (those alone turned into a turned object's frame) and their 1 / direction.
+    if turned:
+      k_origin, k_dirs = _to_object_frame(origin, [d[rays] for d in dirs], room.boxes[k, :2], yaws[k])
+      k_inv = [np.float32(1) / d for d in k_dirs]
+    else:
+      k_origin, k_inv = origin, [d[rays] for d in inv_dir]
+    near, far, _ = _slab(k_origin, k_inv, obj_lo, obj_hi)
+    hit = (near <= far) & (far > 0) & (near < t[rays])
+    rays, k_inv = rays[hit], [d[hit] for d in k_inv]
     if rays.size == 0:
       continue
-    near, far, entry = _slab(k_origin, [d[rays, None] for d in k_inv], lo[None], hi[None])
+    near, far, entry = _slab(k_origin, [d[:, None] for d in k_inv], lo[None], hi[None])
     near = np.where((near <= far) & (near > 0), near, np.inf)
     best = near.argmin(-1)
     picked = np.arange(len(rays))
@@ -722,22 +723,18 @@ def render_view(room: Room, cam2world: np.ndarray, intrinsics: np.ndarray | None
   to_light = [np.float32(room.light[a]) - points[a] for a in range(3)]
   distance = np.sqrt(to_light[0] ** 2 + to_light[1] ** 2 + to_light[2] ** 2)
   # Texture coordinates: the two in-plane axes of the face (x-face: y, z; y-face: x, z; z-face: x, y).
-  frame_dirs, frame_points, frame_light = dirs, points, to_light
+  # The rays that hit a turned object see it in its own frame: their points, directions and light vectors turned
+  # by -yaw (points about the object's centre).
+  frame_points, frame_dirs, frame_light = list(points), list(dirs), list(to_light)
   hit_turned = np.nonzero(ray_object >= 0)[0]
   if hit_turned.size:
-    centre = room.boxes[ray_object[hit_turned], :2]
-    yaw = yaws[ray_object[hit_turned]]
-    frame_dirs, frame_points, frame_light = [list(v) for v in (dirs, points, to_light)]
-    turned_points = _turn_xy([points[0][hit_turned] - centre[:, 0], points[1][hit_turned] - centre[:, 1]], -yaw)
-    turned_dirs = _turn_xy([dirs[0][hit_turned], dirs[1][hit_turned]], -yaw)
-    turned_light = _turn_xy([to_light[0][hit_turned], to_light[1][hit_turned]], -yaw)
-    for a in range(2):
-      frame_points[a] = frame_points[a].copy()
-      frame_points[a][hit_turned] = turned_points[a] + centre[:, a]
-      frame_dirs[a] = frame_dirs[a].copy()
-      frame_dirs[a][hit_turned] = turned_dirs[a]
-      frame_light[a] = frame_light[a].copy()
-      frame_light[a][hit_turned] = turned_light[a]
+    centre, yaw = room.boxes[ray_object[hit_turned], :2], yaws[ray_object[hit_turned]]
+    for values, about in ((frame_points, centre), (frame_dirs, np.zeros_like(centre)),
+                          (frame_light, np.zeros_like(centre))):
+      turned = _turn_xy([values[a][hit_turned] - about[:, a] for a in range(2)], -yaw)
+      for a in range(2):
+        values[a] = values[a].copy()
+        values[a][hit_turned] = turned[a] + about[:, a]
   facing = -np.sign(np.choose(axis, frame_dirs)) * np.choose(axis, frame_light)
   lambert = np.maximum(facing / distance, 0)
   falloff = np.float32(room.light_power) / (1 + np.float32(0.04) * distance ** 2)
@@ -749,10 +746,16 @@ def render_view(room: Room, cam2world: np.ndarray, intrinsics: np.ndarray | None
   return rgb, t.reshape(height, width), instance.reshape(height, width)
 
 
-def _turn_xy(xy, yaw):
-  """[x, y] arrays turned counter-clockwise by yaw (radians, scalar or per element), as float32."""
-  c, s = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
+def _turn_xy(xy, yaw, dtype=np.float32):
+  """[x, y] arrays turned counter-clockwise by yaw (radians, scalar or per element), with cos / sin in `dtype` (the
+  renderer's float32; float64 for the geometry queries)."""
+  c, s = np.cos(yaw).astype(dtype), np.sin(yaw).astype(dtype)
   return [c * xy[0] - s * xy[1], s * xy[0] + c * xy[1]]
+
+
+def _away_from_zero(d: np.ndarray) -> np.ndarray:
+  """Direction components that round to ~0 keep their sign (so that exit-plane choices agree with 1 / d)."""
+  return np.where(np.abs(d) < 1e-12, np.copysign(np.float32(1e-12), d), d)
 
 
 def _to_object_frame(origin, dirs, centre_xy, yaw):
@@ -760,16 +763,14 @@ def _to_object_frame(origin, dirs, centre_xy, yaw):
   centre = np.asarray(centre_xy, np.float32)
   ox, oy = _turn_xy([origin[0] - centre[0], origin[1] - centre[1]], -yaw)
   dx, dy = _turn_xy([dirs[0], dirs[1]], -yaw)
-  dx = np.where(np.abs(dx) < 1e-12, np.copysign(np.float32(1e-12), dx), dx)
-  dy = np.where(np.abs(dy) < 1e-12, np.copysign(np.float32(1e-12), dy), dy)
-  return np.array([ox + centre[0], oy + centre[1], origin[2]], np.float32), [dx, dy, dirs[2]]
+  return (np.array([ox + centre[0], oy + centre[1], origin[2]], np.float32),
+          [_away_from_zero(dx), _away_from_zero(dy), dirs[2]])
 
 
 def _turned_extent(lo, hi, centre_xy, yaw):
   """The world axis-aligned extent of the box [lo, hi] (object frame) turned by yaw about centre_xy."""
   corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])], np.float64) - centre_xy
-  c, s = np.cos(yaw), np.sin(yaw)
-  turned = corners @ np.array([[c, s], [-s, c]]) + centre_xy
+  turned = np.stack(_turn_xy([corners[:, 0], corners[:, 1]], yaw, np.float64), -1) + centre_xy
   return (np.array([*turned.min(0), lo[2]], np.float32), np.array([*turned.max(0), hi[2]], np.float32))
 
 
