@@ -192,7 +192,7 @@ def frame_points(record: scannet.SceneRecord, indices: Sequence[int], max_points
     depth_mm = transforms.decode_depth_png(record.depth[index]) if record.depth[index] else None
     if depth_mm is None:
       continue
-    color_hw = scannet.jpeg_size(record.frames[index])
+    color_hw = scannet.image_size(record.frames[index])
     image = transforms.decode_jpeg(record.frames[index]) if colors or color_hw is None else None
     if color_hw is None:
       color_hw = image.shape[:2]

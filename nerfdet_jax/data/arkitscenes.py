@@ -47,8 +47,10 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from nerfdet_jax import capture
 from nerfdet_jax import errors
 from nerfdet_jax.data import scannet
+from nerfdet_jax.data import transforms
 
 log = logging.getLogger(__name__)
 
@@ -184,22 +186,19 @@ def read_annotation(path: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict
           dict(skipped))
 
 
-def scene_alignment(cam2world: np.ndarray, depths: Sequence[np.ndarray | None], intrinsics: np.ndarray) -> np.ndarray:
+def scene_alignment(cam2world: np.ndarray, depth_pngs: Sequence[bytes], intrinsics: np.ndarray,
+                    image_hw: Sequence[int]) -> np.ndarray:
   """The translation [4, 4] that puts the floor at z = 0 and the scene's extent around x = y = 0 (module doc).
 
-  cam2world [F, 4, 4]; depths: per frame the depth in metres at the frame's resolution or None."""
+  cam2world [F, 4, 4]; depth_pngs: per frame the stored depth PNG (b'' where none), decoded here for the
+  ALIGNMENT_FRAMES frames the alignment reads only; intrinsics [3, 3] at image_hw, the colour frames' size."""
   points = []
   picks = np.unique(np.linspace(0, len(cam2world) - 1, min(ALIGNMENT_FRAMES, len(cam2world))).astype(int))
   for f in picks:
-    depth = depths[f]
-    if depth is None:
-      continue
-    rows, cols = np.mgrid[0:depth.shape[0]:4, 0:depth.shape[1]:4]
-    z = depth[rows, cols]
-    keep = z > 0.1
-    cam = np.stack([(cols[keep] - intrinsics[0, 2]) / intrinsics[0, 0] * z[keep],
-                    (rows[keep] - intrinsics[1, 2]) / intrinsics[1, 1] * z[keep], z[keep]], -1)
-    points.append(cam @ cam2world[f, :3, :3].T + cam2world[f, :3, 3])
+    depth_mm = transforms.decode_depth_png(depth_pngs[f])
+    if depth_mm is not None:
+      depth = transforms.resize_depth(depth_mm, image_hw, image_hw)
+      points.append(capture.backproject_depth(depth, intrinsics, cam2world[f], stride=4)[0])
   align = np.eye(4)
   if points and sum(len(p) for p in points) >= 100:
     cloud = np.concatenate(points)
@@ -267,8 +266,9 @@ def _pincam_for(folder: str, video_id: str, stamp: float) -> str | None:
 def read_video(folder: str, video_id: str | None = None, *, load_depth: bool = True) -> scannet.SceneRecord:
   """One video folder -> a scene record in this project's frame (floor at z = 0, centred), boxes with yaws.
 
-  Frames are the lowres_wide PNGs as stored (not re-encoded); depth the lowres_depth PNG of the same name (b''
-  where missing or not asked for; it is still read for the alignment)."""
+  Frames are the lowres_wide PNGs as stored (not re-encoded; their size read from the header); depth the
+  lowres_depth PNG of the same name (b'' where missing, not 16-bit or not asked for; the alignment still decodes
+  the few frames it reads)."""
   video_id = video_id or os.path.basename(os.path.normpath(folder))
   frames_dir = os.path.join(folder, f'{video_id}_frames')
   rgb_dir = os.path.join(frames_dir, 'lowres_wide')
@@ -304,34 +304,29 @@ def read_video(folder: str, video_id: str | None = None, *, load_depth: bool = T
   skipped['other intrinsics'] = int(len(close) - sum(close))
   kept = [item for item, ok in zip(kept, close) if ok]
 
-  frame_names, frames, depth_bytes, depths, poses = [], [], [], [], []
+  frame_names, frames, depth_bytes, poses = [], [], [], []
   for path, pose_index, hw in kept:
     with open(path, 'rb') as f:
       data = f.read()
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if image is None or image.shape[:2] != hw:
+    if scannet.image_size(data) != hw:
       skipped['unreadable or not the .pincam size'] += 1
       continue
     depth_path = os.path.join(frames_dir, 'lowres_depth', os.path.basename(path))
-    stored, depth = b'', None
+    stored = b''
     if os.path.exists(depth_path):
       with open(depth_path, 'rb') as f:
         stored = f.read()
-      decoded = cv2.imdecode(np.frombuffer(stored, np.uint8), cv2.IMREAD_UNCHANGED)
-      if decoded is not None and decoded.dtype == np.uint16:
-        depth = cv2.resize(decoded, (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST).astype(np.float64) / 1000.0
-      else:
+      if scannet.png_bit_depth(stored) != 16:
         stored = b''
     frame_names.append(os.path.splitext(os.path.basename(path))[0][len(video_id) + 1:])
     frames.append(data)
-    depth_bytes.append(stored if load_depth else b'')
-    depths.append(depth)
+    depth_bytes.append(stored)
     poses.append(pose_c2w[pose_index])
   if not frames:
     raise ArkitDataError(f'Video {video_id}: no frame of {rgb_dir} could be read.')
   poses = np.stack(poses)
   scannet.check_poses(poses, f'Video {video_id} ({traj_path})', error=ArkitDataError)
-  align = scene_alignment(poses, depths, intrinsic)
+  align = scene_alignment(poses, depth_bytes, intrinsic, kept[0][2])
   poses = align @ poses
   boxes, yaws, ids, box_skipped = read_annotation(annotation)
   boxes[:, :3] += align[:3, 3]
@@ -342,6 +337,7 @@ def read_video(folder: str, video_id: str | None = None, *, load_depth: bool = T
     log.warning('%s: skipped %d of %d frames (%s).', video_id, sum(dropped.values()), len(names),
                 ', '.join(f'{k}: {v}' for k, v in sorted(dropped.items())))
   return scannet.SceneRecord(
-      scene_id=video_id, frame_names=frame_names, frames=frames, depth=depth_bytes, cam2world=poses,
+      scene_id=video_id, frame_names=frame_names, frames=frames,
+      depth=depth_bytes if load_depth else [b''] * len(frames), cam2world=poses,
       intrinsics=intrinsic, boxes=boxes.astype(np.float32), labels=np.full(len(boxes), -1, np.int32),
       box_nyu40_ids=ids, skipped=dropped, box_yaws=yaws.astype(np.float32))

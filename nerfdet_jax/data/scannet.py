@@ -191,6 +191,18 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
   return None
 
 
+def png_size(data: bytes) -> tuple[int, int] | None:
+  """(height, width) from a PNG's IHDR chunk, without decoding; None if unreadable."""
+  if len(data) < 29 or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b'IHDR':
+    return None
+  return int.from_bytes(data[20:24], 'big'), int.from_bytes(data[16:20], 'big')
+
+
+def image_size(data: bytes) -> tuple[int, int] | None:
+  """(height, width) of stored JPEG or PNG frame bytes (ScanNet's jpgs, ARKitScenes' pngs), without decoding."""
+  return png_size(data) if data.startswith(_PNG_SIGNATURE) else jpeg_size(data)
+
+
 def png_bit_depth(data: bytes) -> int | None:
   """Bits per sample from a PNG's IHDR chunk (8 or 16 for depth maps), without decoding; None if unreadable."""
   if len(data) < 29 or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b'IHDR':
