@@ -62,7 +62,8 @@ class SceneRecord:
     box_nyu40_ids: [K] int32 NYU40 id of each box.
     skipped: reason -> number of frames dropped.
     box_yaws: [K] float32 yaw of each box (radians about +z, `nerfdet_jax.boxes`), from the optional
-      <scene>_bbox_yaw.npy beside the boxes (this project's extension for oriented boxes); zeros without it.
+      <scene>_bbox_yaw.npy beside the boxes (this project's extension for oriented boxes); zeros without it (also
+      when a record is made without them).
   """
   scene_id: str
   frame_names: list[str]
@@ -75,6 +76,10 @@ class SceneRecord:
   box_nyu40_ids: np.ndarray
   skipped: dict[str, int]
   box_yaws: np.ndarray | None = None
+
+  def __post_init__(self):
+    if self.box_yaws is None:      # records of axis-aligned sources
+      self.box_yaws = np.zeros(len(self.boxes), np.float32)
 
 
 def check_root(root: str) -> str:
