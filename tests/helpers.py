@@ -18,3 +18,14 @@ def rotation_3d_in_axis_z_old(points, angles):
   rot_mat_t = np.stack([np.stack([rot_cos, -rot_sin, zeros]), np.stack([rot_sin, rot_cos, zeros]),
                         np.stack([zeros, zeros, ones])])
   return np.einsum('aij,jka->aik', points, rot_mat_t)
+
+
+def write_run(workdir, config, variables, step=0):
+  """A run folder as training leaves it: config.json and one checkpoint of `variables` at `step`."""
+  import orbax.checkpoint as ocp  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
+  ckpt_lib.write_config(str(workdir), config)
+  checkpointer = ocp.StandardCheckpointer()
+  checkpointer.save(str(workdir / 'checkpoints' / str(step) / 'state'), dict(variables, step=step))
+  checkpointer.wait_until_finished()
+  checkpointer.close()

@@ -11,7 +11,6 @@ import sys
 import cv2
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 import pytest
 
 from nerfdet_jax import capture
@@ -24,6 +23,7 @@ from nerfdet_jax import novel_views
 from nerfdet_jax import sharding
 from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
+from tests import helpers
 import nerfdet_jax
 
 REPO = config_utils.REPO_ROOT
@@ -45,11 +45,7 @@ def run(tmp_path_factory):
   variables = jax.device_get(train_lib.init_variables(config, model))
   variables['params']['head']['cls_conv']['bias'] = variables['params']['head']['cls_conv']['bias'] + 4.0
   workdir = base / 'run'
-  ckpt_lib.write_config(str(workdir), config)
-  checkpointer = ocp.StandardCheckpointer()
-  checkpointer.save(str(workdir / 'checkpoints' / '5' / 'state'), dict(variables, step=5))
-  checkpointer.wait_until_finished()
-  checkpointer.close()
+  helpers.write_run(workdir, config, variables, step=5)
   return dict(base=base, config=config, model=model, variables=variables, workdir=workdir,
               folder=base / 'rooms' / 'posed_images' / SCENE)
 

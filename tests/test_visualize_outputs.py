@@ -12,7 +12,6 @@ import sys
 import cv2
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 import pytest
 from tensorboard.backend.event_processing import event_accumulator
 
@@ -26,6 +25,7 @@ from nerfdet_jax import train_lib
 from nerfdet_jax import visualize
 from nerfdet_jax.data import builders
 from nerfdet_jax.data import pipeline
+from tests import helpers
 
 REPO = config_utils.REPO_ROOT
 REAL_SCENE = 'scene0000_00'
@@ -276,11 +276,7 @@ def runs(tmp_path_factory, scannet_mini_root):
   workdirs = {}
   for name, config in (('synthetic', synthetic), ('real', real)):
     workdir = base / name
-    ckpt_lib.write_config(str(workdir), config)
-    checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(str(workdir / 'checkpoints' / '0' / 'state'), dict(variables, step=0))
-    checkpointer.wait_until_finished()
-    checkpointer.close()
+    helpers.write_run(workdir, config, variables, step=0)
     workdirs[name] = workdir
   return dict(base=base, synthetic_config=synthetic, real_config=real, model=model, variables=variables,
               **workdirs)
@@ -466,11 +462,7 @@ def test_oriented_model_visualize_and_scene_on_an_arkitscenes_video(tmp_path):
   kernel[..., 6] *= 300.0
   variables['params']['head']['reg_conv']['kernel'] = kernel
   workdir = tmp_path / 'run'
-  ckpt_lib.write_config(str(workdir), config)
-  checkpointer = ocp.StandardCheckpointer()
-  checkpointer.save(str(workdir / 'checkpoints' / '0' / 'state'), dict(variables, step=0))
-  checkpointer.wait_until_finished()
-  checkpointer.close()
+  helpers.write_run(workdir, config, variables, step=0)
   evaluated, captured = tmp_path / 'eval', tmp_path / 'capture'
   _eval(f'--ckpt={workdir}', '--visualize=1', f'--out={evaluated}')
   # The validation video as a capture folder (jpg frames, camera-to-world poses, intrinsic.txt), for --scene.
