@@ -126,8 +126,12 @@ def bilinear_sample(image: Array, uv: Array) -> Array:
   return top * (1.0 - dv) + bottom * dv
 
 
+# k of exp(-k var): one for every channel, or (k_rgb, k_features).
+VarianceScale = float | tuple[float, float]
+
+
 def view_statistics(points: Array, images: Array, features: Array, world2cam: Array, intrinsics: Array,
-                    feature_stride: float, *, variance_scale: float = 1.0,
+                    feature_stride: float, *, variance_scale: VarianceScale = 1.0,
                     remat: bool = True) -> tuple[Array, Array]:
   """Masked mean and exp(-k variance) over views of bilinearly sampled RGB and features (the G-MLP input).
 
@@ -156,7 +160,8 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
     feature_stride: image pixels per feature pixel (4 for P2).
     variance_scale: k in exp(-k var). The original's k = 1 leaves the RGB term within a per cent of 1 for any
       plausible spread of colours in [0, 1] (a variance of 0.005, a metre off a textured surface, gives 0.995);
-      k ~ 1 / (typical variance) spreads it over (0, 1).
+      k ~ 1 / (typical variance) spreads it over (0, 1). A pair (k_rgb, k_features) scales the colour and the
+      feature channels apart (the learnt features' variances are not on the colours' scale).
     remat: checkpoint the per-view scan body (backward memory independent of V).
 
   Returns:
@@ -201,14 +206,21 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
   centred_mean = value_sum * inv_count
   variance = jnp.maximum(square_sum * inv_count - centred_mean * centred_mean, 0.0)
   mean = jnp.where(seen, centred_mean + shift, 0.0)
-  exp_neg_var = jnp.where(seen, jnp.exp(-variance_scale * variance), 0.0)
+  if isinstance(variance_scale, (tuple, list)):
+    k_rgb, k_features = variance_scale
+    scale = jnp.concatenate([jnp.full((3,), k_rgb, jnp.float32),
+                             jnp.full((n_channels - 3,), k_features, jnp.float32)])
+  else:
+    scale = variance_scale
+  exp_neg_var = jnp.where(seen, jnp.exp(-scale * variance), 0.0)
   stats = jnp.concatenate([mean, exp_neg_var], axis=-1)
   return stats, count
 
 
 def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, images: Array, features: Array,
-                  world2cam: Array, intrinsics: Array, feature_stride: float, *, variance_scale: float = 1.0,
-                  spacing: float | None = None, remat: bool = True) -> tuple[Array, Array]:
+                  world2cam: Array, intrinsics: Array, feature_stride: float, *,
+                  variance_scale: VarianceScale = 1.0, spacing: float | None = None,
+                  remat: bool = True) -> tuple[Array, Array]:
   """Opacity of each voxel point from the shared G-MLP density: alpha = 1 - exp(-sigma * spacing).
 
   No sigmoid and no temperature, as the original (which has no spacing: `spacing=None` means 1); gradients are

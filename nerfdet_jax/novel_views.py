@@ -40,8 +40,8 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
         field_fn, intr, w2c, batch['target_images'].shape[2:4], n.near, n.far, n.n_samples,
         fields['images'][0], fields['features'][0], fields['world2cam'][0], fields['intrinsics'][0],
         config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
-        min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale, spacing=n.alpha_spacing,
-        n_importance=n.n_importance, **nerfdet.ray_options(config))
+        min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
+        spacing=n.alpha_spacing, n_importance=n.n_importance, **nerfdet.ray_options(config))
 
   return jax.jit(render)
 

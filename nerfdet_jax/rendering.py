@@ -246,7 +246,7 @@ def importance_grid(n_samples: int) -> Array:
 
 def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, images: Array, features: Array,
                world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
-               min_observed_samples: int = 9, *, variance_scale: float = 1.0, spacing: bool = False,
+               min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0, spacing: bool = False,
                fine_u: Array | None = None, original_hw: Sequence[int] | None = None,
                depth_bounds: tuple[Array, Array] | None = None, remat: bool = True) -> dict[str, Array]:
   """Renders ONE ray from the source views: view statistics at its samples -> field -> volume rendering.
@@ -317,7 +317,7 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
 
 def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, images: Array, features: Array,
                 world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
-                min_observed_samples: int = 9, *, variance_scale: float = 1.0, spacing: bool = False,
+                min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0, spacing: bool = False,
                 fine_u: Array | None = None, original_hw: Sequence[int] | None = None,
                 batch_depth_clamp: bool = False, remat: bool = True) -> dict[str, Array]:
   """`render_ray` vmapped over rays (the source views are shared, not copied per ray).
@@ -352,7 +352,7 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
 def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_hw: Sequence[int], near: float,
                  far: float, n_samples: int, images: Array, features: Array, source_world2cam: Array,
                  source_intrinsics: Array, feature_stride: float, chunk: int, margin: int = 0,
-                 min_views: int = 2, min_observed_samples: int = 9, *, variance_scale: float = 1.0,
+                 min_views: int = 2, min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0,
                  spacing: bool = False, n_importance: int = 0, original_hw: Sequence[int] | None = None,
                  pixel_offset: float = 0.0) -> dict[str, Array]:
   """Renders every pixel of one (target) view with deterministic samples, `chunk` rays at a time.

@@ -369,6 +369,13 @@ def test_variance_scale_and_voxel_spacing_by_hand():
   np.testing.assert_array_equal(np.asarray(scaled)[~seen], 0.0)
   assert np.any(np.asarray(scaled[:, half:])[seen] < 0.9 * np.asarray(plain[:, half:])[seen])
 
+  # A pair scales the colour channels and the feature channels apart: (k_rgb, k_features).
+  pair, _ = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride,
+                                    variance_scale=(40.0, 1.0))
+  np.testing.assert_allclose(pair[:, :half], plain[:, :half], rtol=1e-6)
+  np.testing.assert_allclose(pair[:, half:half + 3], scaled[:, half:half + 3], rtol=1e-6, atol=1e-7)
+  np.testing.assert_allclose(pair[:, half + 3:], plain[:, half + 3:], rtol=1e-6, atol=1e-7)
+
   density_fn = lambda p, s: jnp.sum(s, axis=-1)
   alpha, _ = lifting.voxel_opacity(density_fn, points, images, features, world2cam, intrinsics, stride,
                                    variance_scale=40.0, spacing=0.25)

@@ -157,7 +157,8 @@ def test_total_is_the_weighted_sum_of_its_terms(root):
 
 
 @pytest.mark.parametrize('variant', [{}, {'nerf.variance_scale': 50.0, 'nerf.alpha_spacing': True,
-                                          'nerf.density_activation': 'softplus', 'nerf.density_bias': -1.0}])
+                                          'nerf.density_activation': 'softplus', 'nerf.density_bias': -1.0,
+                                          'nerf.rgb_variance_scale': 200.0}])
 def test_model_alpha_is_voxel_opacity_recomputed_outside(root, variant):
   config = _tiny(root, **variant)
   n, m = config.nerf, config.model
@@ -174,9 +175,11 @@ def test_model_alpha_is_voxel_opacity_recomputed_outside(root, variant):
   density = lambda p, s: mlp.apply({'params': variables['params']['gmlp']}, p, s, None)[0]
   points = geometry.voxel_points(batch['origin'][0], m.n_voxels, m.voxel_size)
   spacing = float(np.mean(m.voxel_size)) if n.alpha_spacing else None
+  # The colours' own k when set: (k_rgb, k_features).
+  scale = (n.rgb_variance_scale, n.variance_scale) if n.rgb_variance_scale > 0 else n.variance_scale
   alpha, _ = jax.jit(lambda f: lifting.voxel_opacity(
       density, points, batch['images'][0].astype(jnp.float32) / 255.0, f, batch['world2cam'][0],
-      batch['intrinsics'][0], m.feature_stride, variance_scale=n.variance_scale, spacing=spacing))(mapped)
+      batch['intrinsics'][0], m.feature_stride, variance_scale=scale, spacing=spacing))(mapped)
   # Float32 rounding of two differently fused programs; a replaced or mis-wired opacity differs by O(0.1).
   np.testing.assert_allclose(np.asarray(outputs['alpha'][0]), np.asarray(alpha), rtol=1e-3, atol=1e-4)
   seen = np.asarray(outputs['count'][0]) > 0

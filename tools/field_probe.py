@@ -69,7 +69,7 @@ def main(argv):
     def loss_fn(p):
       out = rendering.render_rays(field(p), rays['origins'], rays['directions'], t, images,
                                   pooled(images, stride), batch['world2cam'], batch['intrinsics'], stride,
-                                  n.min_views, n.min_observed_samples, variance_scale=n.variance_scale,
+                                  n.min_views, n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
                                   spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays))
       return sum(losses.photometric_loss(out[key], rays['rgb'], out['valid'])
                  for key in ('rgb', 'coarse_rgb') if key in out)
@@ -85,8 +85,8 @@ def main(argv):
         field(params), batch['target_intrinsics'][0], batch['target_world2cam'][0], config.data.image_size,
         n.near, n.far, n.n_samples, images, pooled(images, stride), batch['world2cam'], batch['intrinsics'],
         stride, n.render_chunk, margin=n.margin, min_views=n.min_views,
-        min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale, spacing=n.alpha_spacing,
-        n_importance=n.n_importance)
+        min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
+        spacing=n.alpha_spacing, n_importance=n.n_importance)
 
   def evaluate(params, scenes):
     values = []

@@ -38,7 +38,7 @@ def _rays(config, fields, data):
   return rendering.render_rays(field_fn, jnp.asarray(data['ray_origins']), jnp.asarray(data['ray_directions']), t,
                                fields['images'][0], fields['features'][0], fields['world2cam'][0],
                                fields['intrinsics'][0], config.model.feature_stride, min_views=n.min_views,
-                               min_observed_samples=n.min_observed_samples, variance_scale=n.variance_scale,
+                               min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
                                spacing=n.alpha_spacing, original_hw=nerfdet.ray_options(config)['original_hw'])
 
 

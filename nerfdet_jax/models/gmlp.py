@@ -116,6 +116,14 @@ def from_config(nerf: ml_collections.ConfigDict, **kwargs) -> GeometryMLP:
                      density_bias=nerf.density_bias, color_mode=nerf.color_mode, **kwargs)
 
 
+def variance_scales(nerf: ml_collections.ConfigDict) -> float | tuple[float, float]:
+  """The `variance_scale` argument of `lifting.view_statistics` for `config.nerf`: `variance_scale` on every
+  channel, or (rgb_variance_scale, variance_scale) when `rgb_variance_scale` > 0."""
+  if nerf.rgb_variance_scale > 0:
+    return (float(nerf.rgb_variance_scale), float(nerf.variance_scale))
+  return nerf.variance_scale
+
+
 def init_params(module: GeometryMLP, rng: jax.Array, stats_dim: int, with_color: bool) -> Any:
   """A fresh parameter tree of `module` for `stats_dim` statistics (`GeometryMLP.parameters`)."""
   return module.init(rng, stats_dim, with_color, method=GeometryMLP.parameters)['params']

@@ -203,7 +203,7 @@ class NeRFDet(nn.Module):
           return jnp.reshape(-jnp.expm1(-sigma), p.shape[:-1])
       else:
         opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride,
-                                                               variance_scale=n.variance_scale,
+                                                               variance_scale=gmlp_lib.variance_scales(n),
                                                                spacing=voxel_spacing)[0]
       alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics)
       outputs['alpha'] = alpha
@@ -287,7 +287,7 @@ class NeRFDet(nn.Module):
           fine_u = rendering.importance_grid(n.n_importance)
       out = rendering.render_rays(field_fn, rays['origins'], rays['directions'], t, images, feats, w2c, intr,
                                   stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples,
-                                  variance_scale=n.variance_scale, spacing=n.alpha_spacing, fine_u=fine_u,
+                                  variance_scale=gmlp_lib.variance_scales(n), spacing=n.alpha_spacing, fine_u=fine_u,
                                   original_hw=options['original_hw'],
                                   batch_depth_clamp=self.config.model.original.batch_depth_clamp)
       valid = out['valid']
