@@ -117,6 +117,9 @@ def base_config() -> ml_collections.ConfigDict:
   n.mlp_depth = 4                       # skip concat after the last trunk layer -> 256 + 133 = 389
   n.pe_freqs = 10                       # positional encoding of world points, no pi factor
   n.dir_freqs = 4                       # encoding of the (unnormalised) ray direction
+  n.color_pe_freqs = -1                 # >= 0: the colour head also reads PE(point) at these frequencies (then
+                                        # pe_freqs, the trunk's and the density's, can be lower); -1: it does not
+                                        # (original: -1)
   n.color_width = 128
   n.n_rays = 2048
   n.n_samples = 64
@@ -252,7 +255,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     n = c.nerf
     n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
     n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
-    n.rgb_variance_scale = 0.0
+    n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs = 0.0, 10, -1
     c.model.opacity_floor = 0.0
   elif variant == 'original':
     # The original's computation throughout (the released checkpoints' model), its NeRF branch included.

@@ -69,6 +69,27 @@ def test_forward_matches_a_numpy_transcription():
   np.testing.assert_allclose(sigma_only, sigma, rtol=1e-6)
 
 
+def test_colour_head_reads_the_point_encoding_when_asked():
+  # pe_freqs=0 in the trunk, PE(point, 2) into the colour head: a numpy transcription of both heads.
+  mlp = GeometryMLP(width=16, depth=2, pe_freqs=0, dir_freqs=1, color_pe_freqs=2, color_width=8)
+  params, points, stats, directions = _init(mlp, n_stats=6, seed=3)
+  params = jax.tree_util.tree_map(
+      lambda x: x + 0.1 * np.random.default_rng(x.size).normal(size=x.shape).astype(np.float32), params)
+  sigma, rgb = mlp.apply({'params': params}, points, stats, directions)
+  p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params)
+  dense = lambda name, x: x @ p[name]['kernel'] + p[name]['bias']
+  relu = lambda x: np.maximum(x, 0)
+  encoded = np.concatenate([np.asarray(points, np.float64), stats], -1)     # PE with 0 frequencies: the point
+  hidden = relu(dense('trunk_1', relu(dense('trunk_0', encoded))))
+  trunk = np.concatenate([hidden, encoded], -1)
+  assert p['color_hidden']['kernel'].shape[0] == 16 + (3 + 6 * 1) + (3 + 6 * 2)
+  color = relu(dense('color_hidden', np.concatenate(
+      [dense('bottleneck', trunk), np.asarray(positional_encoding(directions, 1)),
+       np.asarray(positional_encoding(points, 2))], -1)))
+  np.testing.assert_allclose(sigma, relu(dense('sigma_head', trunk))[:, 0], rtol=1e-4, atol=1e-5)
+  np.testing.assert_allclose(rgb, 1 / (1 + np.exp(-dense('color_out', color))), rtol=1e-4, atol=1e-5)
+
+
 def test_density_nonnegative_colour_in_open_unit_interval():
   mlp = GeometryMLP()
   params, *_ = _init(mlp)

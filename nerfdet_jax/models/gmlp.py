@@ -40,7 +40,7 @@ class GeometryMLP(nn.Module):
   skip_layer=3 fires only after its last layer L3, with nothing after it in the trunk);
   sigma = activation(Dense(1)(trunk) + density_bias) with ReLU (the original) or softplus;
   colour: bottleneck Dense(width) (no activation), concat PE(direction) (3 + 6 dir_freqs = 27, on the
-  unnormalised direction), Dense(color_width) + ReLU, Dense(3) + sigmoid (`color_mode` 'mlp'), or that logit
+  unnormalised direction) and, with color_pe_freqs >= 0, PE(point) at those frequencies, Dense(color_width) + ReLU, Dense(3) + sigmoid (`color_mode` 'mlp'), or that logit
   on top of the sources' mean colour ('residual'), or the mean colour alone ('mean').
   Xavier-uniform kernels and zero biases everywhere, as the original. Initialise with directions so that the
   colour layers exist; calls with directions=None then compute only sigma.
@@ -49,6 +49,9 @@ class GeometryMLP(nn.Module):
   depth: int = 4           # trunk layers; the skip concat follows the last one
   pe_freqs: int = 10       # frequencies of the point encoding (no pi factor)
   dir_freqs: int = 4       # frequencies of the direction encoding
+  # >= 0: the colour head also reads PE(point) at these frequencies (so the trunk, hence the density, can take
+  # fewer, e.g. pe_freqs=0, while the colour keeps the position); -1: it does not (the original).
+  color_pe_freqs: int = -1
   color_width: int = 128   # hidden width of the colour head
   density_activation: str = 'relu'  # 'relu' (the original) or 'softplus' (smooth, never dead)
   density_bias: float = 0.0  # added before the activation (the original: 0); < 0 starts the field transparent
@@ -94,9 +97,11 @@ class GeometryMLP(nn.Module):
     if directions is None:
       return sigma, None
     bottleneck = self._dense(self.width, 'bottleneck')(trunk)
-    view = positional_encoding(directions.astype(jnp.float32), self.dir_freqs).astype(bottleneck.dtype)
+    color_inputs = [bottleneck, positional_encoding(directions.astype(jnp.float32), self.dir_freqs)]
+    if self.color_pe_freqs >= 0:
+      color_inputs.append(positional_encoding(points.astype(jnp.float32), self.color_pe_freqs))
     color_hidden = nn.relu(self._dense(self.color_width, 'color_hidden')(
-        jnp.concatenate([bottleneck, view], axis=-1)))
+        jnp.concatenate([x.astype(bottleneck.dtype) for x in color_inputs], axis=-1)))
     logits = self._dense(3, 'color_out')(color_hidden).astype(jnp.float32)
     if self.color_mode == 'mlp':
       return sigma, nn.sigmoid(logits)
@@ -109,10 +114,10 @@ class GeometryMLP(nn.Module):
 
 
 def from_config(nerf: ml_collections.ConfigDict, **kwargs) -> GeometryMLP:
-  """The G-MLP of `config.nerf` (mlp_width, mlp_depth, pe_freqs, dir_freqs, color_width, density_activation,
-  density_bias, color_mode); kwargs go to the module (e.g. its name)."""
+  """The G-MLP of `config.nerf` (mlp_width, mlp_depth, pe_freqs, dir_freqs, color_pe_freqs, color_width,
+  density_activation, density_bias, color_mode); kwargs go to the module (e.g. its name)."""
   return GeometryMLP(width=nerf.mlp_width, depth=nerf.mlp_depth, pe_freqs=nerf.pe_freqs, dir_freqs=nerf.dir_freqs,
-                     color_width=nerf.color_width, density_activation=nerf.density_activation,
+                     color_pe_freqs=nerf.color_pe_freqs, color_width=nerf.color_width, density_activation=nerf.density_activation,
                      density_bias=nerf.density_bias, color_mode=nerf.color_mode, **kwargs)
 
 
