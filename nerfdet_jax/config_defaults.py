@@ -112,7 +112,8 @@ def base_config() -> ml_collections.ConfigDict:
   # ------------------------------------------------------------------ NeRF branch / shared G-MLP
   c.nerf = n = ml_collections.ConfigDict()
   n.enabled = True                      # NeRF rendering loss in training (off in the baseline)
-  n.feature_channels = 32               # `mapping`: Linear(fpn_channels -> 32)
+  n.feature_channels = 32               # `mapping`: Linear(fpn_channels -> 32); 0: the G-MLP reads the colour
+                                        # statistics alone (original: 32)
   n.mlp_width = 256
   n.mlp_depth = 4                       # skip concat after the last trunk layer -> 256 + 133 = 389
   n.pe_freqs = 10                       # positional encoding of world points, no pi factor

@@ -2,6 +2,8 @@
 inside the model equal the public functions recomputed outside it, a perfect head scores perfectly through the
 evaluation path, and scenes batched together behave as scenes run alone."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -138,6 +140,37 @@ def test_feature_grad_scale_keeps_the_nerf_loss_off_the_2d_network(root, scale):
                       mutable=['batch_stats'])[0], batch, reference)['photometric'])(variables['params'])
   # Two programs (value_and_grad and the forward alone) fuse differently: float32 rounding apart, the same value.
   np.testing.assert_allclose(float(value), float(ref_value), rtol=1e-5)
+
+
+def test_no_mapped_features_the_gmlp_reads_the_colour_statistics_alone(root):
+  """feature_channels=0: no `mapping`, G-MLP input [PE(point), rgb mean, exp(-k rgb var)], the photometric loss
+  trains the G-MLP and nothing of the 2D network; the opacity is voxel_opacity with zero-channel features."""
+  config = _tiny(root, 'nerf_only', **{'nerf.feature_channels': 0})
+  n, m = config.nerf, config.model
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  assert 'mapping' not in variables['params']
+  assert variables['params']['gmlp']['trunk_0']['kernel'].shape[0] == 3 + 6 * n.pe_freqs + 2 * 3
+  batch = _batch(config)
+  key = jax.random.key(4, impl=config.rng_impl)
+
+  def photometric(params):
+    outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                             rngs={'nerf': key}, mutable=['batch_stats'])
+    return objective.compute_losses(outputs, batch, config)['photometric'], outputs['alpha']
+
+  (value, alpha), grads = jax.jit(jax.value_and_grad(photometric, has_aux=True))(variables['params'])
+  assert np.isfinite(float(value)) and _abs_sum(grads['gmlp']) > 0
+  assert _abs_sum(grads['backbone']) == 0 and _abs_sum(grads['fpn']) == 0
+  density = functools.partial(gmlp_lib.density_fn, gmlp_lib.from_config(n), variables['params']['gmlp'])
+  points = geometry.voxel_points(batch['origin'][0], m.n_voxels, m.voxel_size)
+  images = batch['images'][0].astype(jnp.float32) / 255.0
+  empty = jnp.zeros(images.shape[:1] + (images.shape[1] // m.feature_stride, images.shape[2] // m.feature_stride, 0))
+  spacing = float(np.mean(m.voxel_size)) if n.alpha_spacing else None
+  want, _ = jax.jit(lambda: lifting.voxel_opacity(density, points, images, empty, batch['world2cam'][0],
+                                                  batch['intrinsics'][0], m.feature_stride,
+                                                  variance_scale=n.variance_scale, spacing=spacing))()
+  np.testing.assert_allclose(np.asarray(alpha[0]), np.asarray(want), rtol=1e-3, atol=1e-4)
 
 
 def test_total_is_the_weighted_sum_of_its_terms(root):

@@ -4,6 +4,8 @@
       [--panels=train/nerf_psnr,train/nerf_depth_mae,val/nvs_psnr,val/mAP_0.25]
 
 Each positional argument is LABEL=RUN_DIR (several runs with the same label, e.g. seeds, are drawn in one colour).
+With --scatter=X,Y it draws one point per run instead: the last logged value of X against that of Y, labelled
+(configs compared at their end, e.g. --scatter=val/nvs_depth_rmse,val/nvs_psnr).
 Needs matplotlib (`pip install -e '.[plots]'`).
 """
 
@@ -17,6 +19,7 @@ _OUT = flags.DEFINE_string('out', None, 'PNG to write.', required=True)
 _PANELS = flags.DEFINE_list('panels', ['train/nerf_psnr', 'train/nerf_depth_mae', 'val/nvs_psnr',
                                        'val/nvs_depth_rmse', 'val/mAP_0.25', 'val/mAP_0.50'],
                             'metrics.jsonl keys, one panel each.')
+_SCATTER = flags.DEFINE_list('scatter', [], 'X,Y: one point per run, its last X against its last Y.')
 _SMOOTH = flags.DEFINE_integer('smooth', 5, 'moving average over this many logged points for train/ keys')
 
 TITLES = {'train/nerf_psnr': 'NeRF PSNR on the training rays (dB)',
@@ -40,6 +43,29 @@ def read_series(run_dir: str, key: str) -> tuple[list[int], list[float]]:
   return steps, [values[s] for s in steps]
 
 
+def last_value(run_dir: str, key: str) -> float | None:
+  """The value of `key` at the last step it was logged at, or None if never."""
+  _, values = read_series(run_dir, key)
+  return values[-1] if values else None
+
+
+def _scatter(plt, runs: list[list[str]], x_key: str, y_key: str) -> None:
+  figure, axis = plt.subplots(figsize=(7, 4.5))
+  for index, (label, run_dir) in enumerate(runs):
+    x, y = last_value(run_dir, x_key), last_value(run_dir, y_key)
+    if x is None or y is None:
+      raise app.UsageError(f'{run_dir}/metrics.jsonl has no {x_key if x is None else y_key}.')
+    axis.plot([x], [y], 'o', color=f'C{index}')
+    axis.annotate(label, (x, y), textcoords='offset points', xytext=(5, 4), fontsize=8)
+  axis.set_xlabel(TITLES.get(x_key, x_key), fontsize=9)
+  axis.set_ylabel(TITLES.get(y_key, y_key), fontsize=9)
+  axis.grid(alpha=0.3)
+  figure.tight_layout()
+  os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
+  figure.savefig(_OUT.value, dpi=90)
+  print(f'Wrote {_OUT.value}')
+
+
 def _smooth(values: list[float], window: int) -> list[float]:
   out = []
   for i in range(len(values)):
@@ -55,6 +81,11 @@ def main(argv):
   runs = [arg.split('=', 1) for arg in argv[1:]]
   if not runs or any(len(r) != 2 for r in runs):
     raise app.UsageError('Pass runs as LABEL=RUN_DIR.')
+  if _SCATTER.value:
+    if len(_SCATTER.value) != 2:
+      raise app.UsageError(f'--scatter takes two keys X,Y, got {_SCATTER.value}.')
+    _scatter(plt, runs, *_SCATTER.value)
+    return
   labels = list(dict.fromkeys(label for label, _ in runs))
   colours = {label: f'C{i}' for i, label in enumerate(labels)}
   panels = _PANELS.value

@@ -176,8 +176,13 @@ class NeRFDet(nn.Module):
     field_fn = density_fn = None
     if self.uses_gmlp():
       # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
-      mapping = nn.Dense(n.feature_channels, name='mapping')
-      mapped = mapping(scaled_gradient(p2, n.feature_grad_scale))
+      if n.feature_channels > 0:
+        mapping = nn.Dense(n.feature_channels, name='mapping')
+        mapped = mapping(scaled_gradient(p2, n.feature_grad_scale))
+      else:
+        # No learnt features: the G-MLP reads the colour statistics alone (and the 2D network gets no NeRF
+        # gradient); `mapping` and the bias it would carry do not exist.
+        mapped = jnp.zeros(p2.shape[:-1] + (0,), jnp.float32)
       rgb01 = colors
       # The features the ray samples read: the original slices P2 to the unpadded image first.
       ray_mapped = (mapped[:, :, :hw[0] // stride, :hw[1] // stride] if original.ray_statistics else mapped)
@@ -192,6 +197,9 @@ class NeRFDet(nn.Module):
     if m.use_opacity:
       voxel_spacing = float(sum(m.voxel_size) / len(m.voxel_size)) if n.alpha_spacing else None
       if original.voxel_statistics:
+        if n.feature_channels == 0:
+          raise errors.ConfigError('config.model.original.voxel_statistics needs the mapped features: set '
+                                   'config.nerf.feature_channels > 0 (the original: 32).')
         bias = mapping.variables['params']['bias']
         unpadded = lambda x, s: x[:, :hw[0] // s, :hw[1] // s]
 
