@@ -42,52 +42,42 @@ def test_xavier_uniform_init_and_zero_bias():
       assert np.abs(kernel).max() > 0.99 * bound
 
 
-def test_forward_matches_a_numpy_transcription():
-  mlp = GeometryMLP(width=16, depth=3, pe_freqs=3, dir_freqs=2, color_width=8)
+def _numpy_field(params, points, stats, directions, depth, pe_freqs, dir_freqs, color_pe_freqs):
+  """(sigma, rgb) of GeometryMLP's 'mlp' colour mode in float64 numpy, written from its docstring."""
+  p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params)
+  dense = lambda name, x: x @ p[name]['kernel'] + p[name]['bias']
+  relu = lambda x: np.maximum(x, 0)
+  encoded = np.concatenate([np.asarray(positional_encoding(points, pe_freqs), np.float64), stats], -1)
+  hidden = encoded
+  for index in range(depth):
+    hidden = relu(dense(f'trunk_{index}', hidden))
+  trunk = np.concatenate([hidden, encoded], -1)
+  color_inputs = [dense('bottleneck', trunk), np.asarray(positional_encoding(directions, dir_freqs))]
+  if color_pe_freqs >= 0:
+    color_inputs.append(np.asarray(positional_encoding(points, color_pe_freqs)))
+  color = relu(dense('color_hidden', np.concatenate(color_inputs, -1)))
+  return relu(dense('sigma_head', trunk))[:, 0], 1 / (1 + np.exp(-dense('color_out', color)))
+
+
+# (pe_freqs, color_pe_freqs): the original's colour head, and PE 0 in the trunk with PE(point, 2) in the colour head.
+@pytest.mark.parametrize('pe_freqs,color_pe_freqs', [(3, -1), (0, 2)])
+def test_forward_matches_a_numpy_transcription(pe_freqs, color_pe_freqs):
+  mlp = GeometryMLP(width=16, depth=3, pe_freqs=pe_freqs, dir_freqs=2, color_pe_freqs=color_pe_freqs,
+                    color_width=8)
   params, points, stats, directions = _init(mlp, n_stats=6, seed=1)
+  width_in = 16 + (3 + 6 * 2) + (3 + 6 * color_pe_freqs if color_pe_freqs >= 0 else 0)
+  assert params['color_hidden']['kernel'].shape[0] == width_in
   # Random biases so that a wrong bias path would show (the init ones are 0).
   params = jax.tree_util.tree_map(
       lambda x: x + 0.1 * np.random.default_rng(x.size).normal(size=x.shape).astype(np.float32), params)
   sigma, rgb = mlp.apply({'params': params}, points, stats, directions)
-  p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params)
-  dense = lambda name, x: x @ p[name]['kernel'] + p[name]['bias']
-  relu = lambda x: np.maximum(x, 0)
-  encoded = np.concatenate([np.asarray(positional_encoding(points, 3)), stats], -1)
-  hidden = encoded
-  for index in range(3):
-    hidden = relu(dense(f'trunk_{index}', hidden))
-  trunk = np.concatenate([hidden, encoded], -1)
-  want_sigma = relu(dense('sigma_head', trunk))[:, 0]
-  color = relu(dense('color_hidden', np.concatenate(
-      [dense('bottleneck', trunk), np.asarray(positional_encoding(directions, 2))], -1)))
-  want_rgb = 1 / (1 + np.exp(-dense('color_out', color)))
+  want_sigma, want_rgb = _numpy_field(params, points, stats, directions, 3, pe_freqs, 2, color_pe_freqs)
   np.testing.assert_allclose(sigma, want_sigma, rtol=1e-4, atol=1e-5)
   np.testing.assert_allclose(rgb, want_rgb, rtol=1e-4, atol=1e-5)
   # Density only: same sigma, no colour.
   sigma_only, none = mlp.apply({'params': params}, points, stats, None)
   assert none is None
   np.testing.assert_allclose(sigma_only, sigma, rtol=1e-6)
-
-
-def test_colour_head_reads_the_point_encoding_when_asked():
-  # pe_freqs=0 in the trunk, PE(point, 2) into the colour head: a numpy transcription of both heads.
-  mlp = GeometryMLP(width=16, depth=2, pe_freqs=0, dir_freqs=1, color_pe_freqs=2, color_width=8)
-  params, points, stats, directions = _init(mlp, n_stats=6, seed=3)
-  params = jax.tree_util.tree_map(
-      lambda x: x + 0.1 * np.random.default_rng(x.size).normal(size=x.shape).astype(np.float32), params)
-  sigma, rgb = mlp.apply({'params': params}, points, stats, directions)
-  p = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params)
-  dense = lambda name, x: x @ p[name]['kernel'] + p[name]['bias']
-  relu = lambda x: np.maximum(x, 0)
-  encoded = np.concatenate([np.asarray(points, np.float64), stats], -1)     # PE with 0 frequencies: the point
-  hidden = relu(dense('trunk_1', relu(dense('trunk_0', encoded))))
-  trunk = np.concatenate([hidden, encoded], -1)
-  assert p['color_hidden']['kernel'].shape[0] == 16 + (3 + 6 * 1) + (3 + 6 * 2)
-  color = relu(dense('color_hidden', np.concatenate(
-      [dense('bottleneck', trunk), np.asarray(positional_encoding(directions, 1)),
-       np.asarray(positional_encoding(points, 2))], -1)))
-  np.testing.assert_allclose(sigma, relu(dense('sigma_head', trunk))[:, 0], rtol=1e-4, atol=1e-5)
-  np.testing.assert_allclose(rgb, 1 / (1 + np.exp(-dense('color_out', color))), rtol=1e-4, atol=1e-5)
 
 
 def test_density_nonnegative_colour_in_open_unit_interval():
