@@ -40,8 +40,9 @@ class GeometryMLP(nn.Module):
   skip_layer=3 fires only after its last layer L3, with nothing after it in the trunk);
   sigma = activation(Dense(1)(trunk) + density_bias) with ReLU (the original) or softplus;
   colour: bottleneck Dense(width) (no activation), concat PE(direction) (3 + 6 dir_freqs = 27, on the
-  unnormalised direction) and, with color_pe_freqs >= 0, PE(point) at those frequencies, Dense(color_width) + ReLU, Dense(3) + sigmoid (`color_mode` 'mlp'), or that logit
-  on top of the sources' mean colour ('residual'), or the mean colour alone ('mean').
+  unnormalised direction) and, with color_pe_freqs >= 0, PE(point) at those frequencies, Dense(color_width) +
+  ReLU, Dense(3) + sigmoid (`color_mode` 'mlp'), or that logit on top of the sources' mean colour ('residual'), or
+  the mean colour alone ('mean').
   Xavier-uniform kernels and zero biases everywhere, as the original. Initialise with directions so that the
   colour layers exist; calls with directions=None then compute only sigma.
   """
@@ -117,8 +118,9 @@ def from_config(nerf: ml_collections.ConfigDict, **kwargs) -> GeometryMLP:
   """The G-MLP of `config.nerf` (mlp_width, mlp_depth, pe_freqs, dir_freqs, color_pe_freqs, color_width,
   density_activation, density_bias, color_mode); kwargs go to the module (e.g. its name)."""
   return GeometryMLP(width=nerf.mlp_width, depth=nerf.mlp_depth, pe_freqs=nerf.pe_freqs, dir_freqs=nerf.dir_freqs,
-                     color_pe_freqs=nerf.color_pe_freqs, color_width=nerf.color_width, density_activation=nerf.density_activation,
-                     density_bias=nerf.density_bias, color_mode=nerf.color_mode, **kwargs)
+                     color_pe_freqs=nerf.color_pe_freqs, color_width=nerf.color_width,
+                     density_activation=nerf.density_activation, density_bias=nerf.density_bias,
+                     color_mode=nerf.color_mode, **kwargs)
 
 
 def variance_scales(nerf: ml_collections.ConfigDict) -> float | tuple[float, float]:
