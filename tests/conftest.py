@@ -6,6 +6,12 @@ os.environ.setdefault('JAX_PLATFORMS', 'cpu')
 _flag = '--xla_force_host_platform_device_count=2'
 if _flag not in os.environ.get('XLA_FLAGS', ''):
   os.environ['XLA_FLAGS'] = (os.environ.get('XLA_FLAGS', '') + ' ' + _flag).strip()
+# The suite is dominated by compiling small programs, which XLA's backend optimisation level 0 compiles in about
+# 60 % of the time (the tiny config's training step on 2 cores: 20 s instead of 35-39 s) and runs a little slower;
+# the values are the same programs' up to float rounding, which every tolerance here covers. The train.py / eval.py
+# processes the tests start get it too (tests/helpers.subprocess_env). Set the level in XLA_FLAGS to override.
+if '--xla_backend_optimization_level' not in os.environ['XLA_FLAGS']:
+  os.environ['XLA_FLAGS'] += ' --xla_backend_optimization_level=0'
 
 # A persistent XLA compilation cache (in .pytest_cache; `make clean` removes it): the pytest workers and every
 # train.py / eval.py they start compile the same tiny programs again and again. The cache key is the program, the

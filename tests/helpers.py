@@ -1,8 +1,20 @@
 """Small helpers shared by several test files."""
 
+import os
+
 import numpy as np
 
 from nerfdet_jax import geometry
+
+
+def subprocess_env(devices: int = 2, **extra: str) -> dict[str, str]:
+  """The environment of a command a test starts (train.py, eval.py, ...): this one, on the CPU, with `devices` host
+  devices and the suite's other XLA flags (tests/conftest.py), updated with `extra`."""
+  count = '--xla_force_host_platform_device_count'
+  flags = [f for f in os.environ.get('XLA_FLAGS', '').split() if not f.startswith(count)]
+  env = dict(os.environ, XLA_FLAGS=' '.join([f'{count}={devices}', *flags]), JAX_PLATFORMS='cpu')
+  env.update(extra)
+  return env
 
 
 def look_at(eye, target, dtype=np.float64) -> np.ndarray:

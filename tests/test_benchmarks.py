@@ -8,6 +8,8 @@ import sys
 
 import pytest
 
+from tests import helpers
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, os.path.join(REPO, 'benchmarks'))
 
@@ -17,7 +19,7 @@ import run_all  # noqa: E402
 
 def test_components_lifting_record(tmp_path):
   out = tmp_path / 'records.jsonl'
-  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=1')
+  env = helpers.subprocess_env(1)
   proc = subprocess.run([sys.executable, 'benchmarks/components.py', '--component=lifting',
                          '--config=configs/synthetic.py:tiny', '--repeats=2', '--warmup=0', f'--out={out}'],
                         cwd=REPO, env=env, capture_output=True, text=True, check=False, timeout=600)

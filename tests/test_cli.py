@@ -17,6 +17,7 @@ import pytest
 
 from nerfdet_jax import checkpoint as ckpt_lib
 from nerfdet_jax import config_utils
+from tests import helpers
 
 REPO = config_utils.REPO_ROOT
 pytestmark = pytest.mark.slow
@@ -29,10 +30,7 @@ def data_flags(tmp_path_factory):
 
 
 def _env(devices: int = 2, **extra) -> dict:
-  env = dict(os.environ, XLA_FLAGS=f'--xla_force_host_platform_device_count={devices}', JAX_PLATFORMS='cpu',
-             PYTHONUNBUFFERED='1')
-  env.update(extra)
-  return env
+  return helpers.subprocess_env(devices, PYTHONUNBUFFERED='1', **extra)
 
 
 def _train(workdir, data_flags, *flags, env=None, check=True):

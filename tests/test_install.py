@@ -15,6 +15,7 @@ import sysconfig
 import pytest
 
 from nerfdet_jax import config_utils
+from tests import helpers
 
 REPO = pathlib.Path(config_utils.REPO_ROOT)
 
@@ -29,8 +30,7 @@ def _run(args, cwd, env, timeout=900):
 @pytest.fixture(scope='module')
 def venv(tmp_path_factory):
   base = tmp_path_factory.mktemp('install')
-  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=2', JAX_PLATFORMS='cpu',
-             PYTHONNOUSERSITE='1')
+  env = helpers.subprocess_env(PYTHONNOUSERSITE='1')
   env.pop('PYTHONPATH', None)
   # Built from a copy of the checkout, so that setuptools' build/ folder lands there and not in the checkout.
   source = base / 'source'

@@ -155,7 +155,7 @@ def test_weights_file_round_trip_and_refusal(run, reference, tmp_path):
 
 
 def test_export_and_eval_from_the_file_as_a_user(run, tmp_path):
-  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=2', JAX_PLATFORMS='cpu')
+  env = helpers.subprocess_env()
   out = tmp_path / 'model.safetensors'
   exported = subprocess.run([sys.executable, '-m', 'nerfdet_jax.export', f'--ckpt={run["workdir"]}', f'--out={out}'],
                             cwd=REPO, env=env, capture_output=True, text=True, timeout=600)

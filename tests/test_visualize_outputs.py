@@ -283,7 +283,7 @@ def runs(tmp_path_factory, scannet_mini_root):
 
 
 def _eval(*flags, check=True):
-  env = dict(os.environ, XLA_FLAGS='--xla_force_host_platform_device_count=2', JAX_PLATFORMS='cpu')
+  env = helpers.subprocess_env()
   result = subprocess.run([sys.executable, os.path.join(REPO, 'eval.py'), *flags], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=600)
   if check:
