@@ -388,7 +388,10 @@ def test_nerf_only_training_raises_the_held_out_psnr(root):
   model = train_lib.create_model(config)
   variables = train_lib.init_variables(config, model, seed=0)
   batch = _batch(config)
-  tx = optax.adam(3e-3)
+  # The config's own rate (1e-3): at 3e-3 the held-out PSNR swung by 3-6 dB from one step to the next (measured
+  # every 6 steps), so where step 60 landed depended on float rounding (17.9 dB at XLA's optimisation level 2, 16.0 at
+  # level 0, from 14.4). At 1e-3 it climbs steadily: 18.3 and 18.5 dB at step 60 on the two levels.
+  tx = optax.adam(config.optim.lr)
   params, batch_stats = variables['params'], variables['batch_stats']
   opt_state = tx.init(params)
 
