@@ -23,6 +23,7 @@ from typing import Any
 from absl import logging
 import grain
 import jax
+from jax.experimental import multihost_utils
 import ml_collections
 import orbax.checkpoint as ocp
 
@@ -341,10 +342,15 @@ class RunCheckpoints:
         reason = _first_line(error)
         failures.append(f'step {step}: {reason}')
         logging.warning('Checkpoint %s cannot be restored (%s); trying an older one.', self.path(step), reason)
+        # Every process has given up on this step before process 0 moves it (a slower one would otherwise read a
+        # folder that is vanishing, and fail for a reason that is not the file's), and none lists the steps again
+        # before the move is done (it would still see the corrupt step as the newest).
+        _sync_processes(f'nerfdet_jax corrupt checkpoint {step}: read')
         if jax.process_index() == 0:
           aside = os.path.join(self.workdir, 'corrupt_checkpoints')
           os.makedirs(aside, exist_ok=True)
           os.rename(self.path(step), os.path.join(aside, f'{step}.{int(time.time())}'))
+        _sync_processes(f'nerfdet_jax corrupt checkpoint {step}: moved')
         self.latest.reload()
     if failures:
       raise CorruptCheckpointError(
@@ -372,6 +378,12 @@ class RunCheckpoints:
   def close(self) -> None:
     self.latest.close()
     self.best.close()
+
+
+def _sync_processes(name: str) -> None:
+  """A barrier of all processes (nothing with one)."""
+  if jax.process_count() > 1:
+    multihost_utils.sync_global_devices(name)
 
 
 def resolve_checkpoint(ckpt: str) -> tuple[str, str]:

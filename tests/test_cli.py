@@ -219,7 +219,7 @@ def test_a_run_that_never_checkpointed_does_not_block_its_rerun(tmp_path):
     ckpt_lib.check_resumable(str(tmp_path), other)
 
 
-def test_a_corrupt_checkpoint_is_named_and_resuming_falls_back(resumed_run, tmp_path):
+def test_a_corrupt_checkpoint_is_named_and_resuming_falls_back(resumed_run, tmp_path, monkeypatch):
   import shutil  # pylint: disable=import-outside-toplevel
   from nerfdet_jax import sharding  # pylint: disable=import-outside-toplevel
   from nerfdet_jax import train_lib  # pylint: disable=import-outside-toplevel
@@ -246,12 +246,19 @@ def test_a_corrupt_checkpoint_is_named_and_resuming_falls_back(resumed_run, tmp_
   tx = train_lib.make_optimizer(config, train_lib.init_variables(config, model, abstract=True)['params'], spe)
   mesh = sharding.make_mesh()
   checkpoints = ckpt_lib.RunCheckpoints(str(workdir), keep=config.runtime.keep_checkpoints)
+  # With several processes, every one has given up on the step before process 0 moves it, and none lists the steps
+  # again before the move is done: the order of the barriers and the move, recorded.
+  events = []
+  rename = os.rename
+  monkeypatch.setattr(ckpt_lib, '_sync_processes', lambda name: events.append(name.rsplit(': ', 1)[-1]))
+  monkeypatch.setattr(ckpt_lib.os, 'rename', lambda *a: (events.append('move'), rename(*a)))
   try:
     step, state = checkpoints.restore_latest_intact(train_lib.abstract_state(config, model, tx, mesh),
                                                     iter(pipeline.make_loader(config, 'train', train=True)))
   finally:
     checkpoints.close()
   assert step == steps[-2] and int(state.step) == steps[-2]
+  assert events == ['read', 'move', 'moved']
   assert ckpt_lib.checkpoint_steps(str(workdir)) == steps[:-1]
   assert [name.split('.')[0] for name in os.listdir(workdir / 'corrupt_checkpoints')] == [str(newest)]
 
