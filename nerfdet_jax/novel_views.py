@@ -24,9 +24,9 @@ NVS_PROTOCOLS = ('heldout', 'nearest')
 
 
 def make_render_fn(config: ml_collections.ConfigDict, model):
-  """Jitted `(variables, scene_batch, target_index) -> dict(rgb [H, W, 3], depth [H, W], opacity, valid)` that
-  renders one held-out target view of ONE scene (batch with a leading axis of 1) with deterministic samples,
-  in chunks of config.nerf.render_chunk rays."""
+  """Jitted `(variables, scene_batch, target_index) -> dict(rgb [H, W, 3], depth [H, W], median_depth, opacity,
+  valid)` that renders one held-out target view of ONE scene (batch with a leading axis of 1) with deterministic
+  samples, in chunks of config.nerf.render_chunk rays."""
   n = config.nerf
   gmlp = gmlp_lib.from_config(n)
 
@@ -73,6 +73,8 @@ def render_novel_views(config, model, variables, host_batch, out_dir, render=Non
       if np.any(gt_depth > 0):
         record.update({f'depth_{k}': val for k, val in metrics.depth_metrics(np.asarray(out['depth']),
                                                                             gt_depth).items()})
+        record.update({f'median_depth_{k}': val for k, val in metrics.depth_metrics(
+            np.asarray(out['median_depth']), gt_depth).items()})
       records.append(record)
       if out_dir and jax.process_index() == 0:
         folder = os.path.join(out_dir, 'nvs')

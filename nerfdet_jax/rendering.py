@@ -80,7 +80,11 @@ def volume_render(sigma: Array, rgb: Array, t: Array, deltas: Array | None = Non
       the range of the whole ray batch: `render_rays(batch_depth_clamp=True)`).
 
   Returns:
-    dict(rgb [3] = sum w c, depth [] = sum w t / (sum w + 1e-8) clamped, weights [S], opacity [] = sum w).
+    dict(rgb [3] = sum w c, depth [] = sum w t / (sum w + 1e-8) clamped, weights [S], opacity [] = sum w,
+    median_depth [] = the first t_i whose cumulative weight reaches half of sum w, clamped likewise (t_0 when
+    sum w = 0; piecewise constant in sigma, so without a useful gradient: an evaluation quantity)).
+    The expected depth of a ray whose weight is split between two surfaces lies between them, where there is
+    nothing; the median depth lies on the one that holds more of the weight.
   """
   optical = sigma.astype(jnp.float32)
   if deltas is not None:
@@ -93,8 +97,10 @@ def volume_render(sigma: Array, rgb: Array, t: Array, deltas: Array | None = Non
   depth = jnp.sum(weights * t) / (opacity + 1e-8)
   low, high = (jnp.min(t), jnp.max(t)) if depth_bounds is None else depth_bounds
   depth = jnp.clip(depth, low, high)
+  median = jnp.argmax(jnp.cumsum(weights) >= 0.5 * opacity)
+  median_depth = jnp.clip(jax.lax.stop_gradient(jnp.asarray(t, jnp.float32)[median]), low, high)
   return dict(rgb=jnp.sum(weights[:, None] * rgb.astype(jnp.float32), axis=0), depth=depth, weights=weights,
-              opacity=opacity)
+              opacity=opacity, median_depth=median_depth)
 
 
 def distortion(weights: Array, t: Array, deltas: Array) -> Array:
@@ -276,8 +282,8 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     depth_bounds: as `volume_render`.
 
   Returns:
-    dict(rgb [3], depth [], opacity [], weights [S (+ Sf)], distortion [] (`distortion` of the weights over
-    the camera depths t, deltas the steps of t), observed [S] bool, valid [] bool) and, with
+    dict(rgb [3], depth [], median_depth [], opacity [], weights [S (+ Sf)], distortion [] (`distortion` of the
+    weights over the camera depths t, deltas the steps of t), observed [S] bool, valid [] bool) and, with
     fine_u, coarse_rgb [3], coarse_depth [] of the coarse samples alone. The observed / valid rules use the
     coarse samples.
   """
@@ -376,7 +382,8 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
     pixel_offset: added to the pixel coordinates of the rays (the original's 0.5).
 
   Returns:
-    dict(rgb [H', W', 3], depth [H', W'], opacity [H', W'], valid [H', W'] bool), H' = H - 2 margin, W' likewise.
+    dict(rgb [H', W', 3], depth [H', W'], median_depth [H', W'] (`volume_render`), opacity [H', W'],
+    valid [H', W'] bool), H' = H - 2 margin, W' likewise.
   """
   height, width = image_hw
   crop_h, crop_w = height - 2 * margin, width - 2 * margin
@@ -394,7 +401,7 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
     out = render_ray(field_fn, ray[0], ray[1], t, images, features, source_world2cam, source_intrinsics,
                      feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
                      spacing=spacing, fine_u=fine_u, original_hw=original_hw)
-    return {key: out[key] for key in ('rgb', 'depth', 'opacity', 'valid')}
+    return {key: out[key] for key in ('rgb', 'depth', 'median_depth', 'opacity', 'valid')}
 
   out = jax.lax.map(one_ray, (origins, directions), batch_size=chunk)
   return {key: jnp.reshape(value, (crop_h, crop_w) + value.shape[1:]) for key, value in out.items()}

@@ -119,17 +119,22 @@ def test_evaluate_novel_views_averages_per_scene(tiny, tmp_path):
   results = novel_views.evaluate_novel_views(tiny, model, variables, out_dir=str(tmp_path), render=render)
   assert results['nvs_nearest_scenes'] == tiny.data.synthetic.num_val_scenes
   # By hand: each view rendered alone, averaged per scene, then over scenes.
-  per_scene = []
+  per_scene, per_scene_median = [], []
   for examples in pipeline.novel_view_examples(tiny, 'validation', 2, 3):
-    values = []
+    values, median_rmse = [], []
     for example in examples:
       batch = {k: jnp.asarray(np.asarray(v)[None]) for k, v in example.items() if k != 'scene_id'}
       out = jax.device_get(render(variables, batch, 0))
       margin = tiny.nerf.margin
       gt = example['target_images'][0, margin:-margin, margin:-margin].astype(np.float32) / 255
       values.append(-10 * np.log10(np.mean((np.clip(out['rgb'], 0, 1) - gt) ** 2)))
+      gt_depth = example['target_depth'][0, margin:-margin, margin:-margin]
+      has = gt_depth > 0
+      median_rmse.append(np.sqrt(np.mean((out['median_depth'][has] - gt_depth[has]) ** 2)))
     per_scene.append(np.mean(values))
+    per_scene_median.append(np.mean(median_rmse))
   np.testing.assert_allclose(results['nvs_nearest_psnr'], np.mean(per_scene), rtol=1e-4)
+  np.testing.assert_allclose(results['nvs_nearest_median_depth_rmse'], np.mean(per_scene_median), rtol=1e-4)
   assert len(list(tmp_path.glob('nvs/*_novel1_view0.png'))) == tiny.data.synthetic.num_val_scenes
 
 

@@ -99,6 +99,31 @@ def test_volume_render_closed_forms():
   np.testing.assert_allclose(out['weights'], want_weights, rtol=1e-5, atol=1e-7)
   np.testing.assert_allclose(out['rgb'], want_rgb, rtol=1e-5)
   np.testing.assert_allclose(out['depth'], want_depth, rtol=1e-5)
+  # The median depth: the first sample whose cumulative weight reaches half the opacity (numpy by hand).
+  cumulative = np.cumsum(want_weights)
+  assert float(out['median_depth']) == t[np.nonzero(cumulative >= 0.5 * cumulative[-1])[0][0]]
+  assert float(empty['median_depth']) == 0.5 and float(hit['median_depth']) == 0.5
+
+
+def test_volume_render_median_depth_of_two_surfaces():
+  """Weight split between two walls: the expected depth lies between them, the median on the heavier one."""
+  t = np.linspace(1.0, 5.0, 9).astype(np.float32)                    # step 0.5
+  rgb = np.zeros((9, 3), np.float32)
+  # A half-transparent wall at t = 2 (alpha 0.4 with delta 1) in front of an opaque one at t = 4.
+  sigma = np.zeros(9, np.float32)
+  sigma[2], sigma[6] = -np.log(0.6), 1e4
+  out = rendering.volume_render(sigma, rgb, t)
+  np.testing.assert_allclose(np.asarray(out['weights'])[[2, 6]], [0.4, 0.6], rtol=1e-6)
+  np.testing.assert_allclose(out['depth'], 0.4 * 2.0 + 0.6 * 4.0, rtol=1e-6)      # 3.2 m: no surface there
+  assert float(out['median_depth']) == 4.0
+  # The front wall more opaque (alpha 0.7): the median moves onto it, the mean to 0.7 * 2 + 0.3 * 4 = 2.6 m.
+  sigma[2] = -np.log(0.3)
+  out = rendering.volume_render(sigma, rgb, t)
+  np.testing.assert_allclose(out['depth'], 2.6, rtol=1e-6)
+  assert float(out['median_depth']) == 2.0
+  # Clamped into the given bounds like the expected depth.
+  bounded = rendering.volume_render(sigma, rgb, t, depth_bounds=(2.5, 5.0))
+  assert float(bounded['median_depth']) == 2.5
 
 
 @pytest.mark.parametrize('case', ['zero', 'first_1e4', 'all_1e30', 'all_1e4'])
@@ -252,6 +277,7 @@ def test_render_ray_solvable_scene():
   wall = origin + 2.0 * direction
   stats, _ = lifting.view_statistics(wall[None], images, features, world2cam, intrinsics, stride)
   np.testing.assert_allclose(out['depth'], 2.0, rtol=1e-6)
+  np.testing.assert_allclose(out['median_depth'], 2.0, rtol=1e-6)
   np.testing.assert_allclose(out['rgb'], stats[0, :3], rtol=1e-5)
   np.testing.assert_allclose(out['opacity'], 1.0, rtol=1e-6)
   np.testing.assert_allclose(out['weights'][6], 1.0, rtol=1e-6)
@@ -329,6 +355,7 @@ def test_render_image_equals_rays_through_pixel_centres():
       origins, directions, np.linspace(0.5, 5.0, 12, dtype=np.float32), images, features, world2cam, intrinsics)
   np.testing.assert_allclose(out['rgb'].reshape(-1, 3), want['rgb'], rtol=1e-4, atol=1e-6)
   np.testing.assert_allclose(out['depth'].reshape(-1), want['depth'], rtol=1e-4)
+  np.testing.assert_allclose(out['median_depth'].reshape(-1), want['median_depth'], rtol=1e-6)
   np.testing.assert_array_equal(out['valid'].reshape(-1), want['valid'])
   assert np.any(out['opacity'] > 0.1)
 
@@ -460,4 +487,5 @@ def test_render_ray_coarse_to_fine_finds_a_thin_wall():
   # The rays' z equals t (camera along +z): the coarse depth is the sample at 2.0, the fine one the slab's front.
   np.testing.assert_allclose(plain['depth'], 2.0, atol=1e-3)
   assert 1.89 <= float(fine['depth']) <= 1.96, float(fine['depth'])
+  assert 1.89 <= float(fine['median_depth']) <= 2.0 and float(plain['median_depth']) == 2.0
   assert float(fine['opacity']) > 0.99
