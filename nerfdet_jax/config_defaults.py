@@ -131,7 +131,7 @@ def base_config() -> ml_collections.ConfigDict:
   n.min_observed_samples = 9            # a ray enters the loss if >= this many samples are observed (> 8)
   n.depth_supervision = False
   n.photometric_weight = 1.0
-  n.depth_weight = 1.0
+  n.depth_weight = 1.0                  # of the depth L1 (metres) beside the summed squared colour error (original: 1)
   n.distortion_weight = 0.0             # mip-NeRF 360's distortion loss on the ray weights, per metre
                                         # (`rendering.distortion`; the original has none: 0)
   n.render_chunk = 2048                 # rays per chunk when rendering whole images at evaluation
@@ -248,7 +248,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     # floored gate.
     n = c.nerf
     n.density_activation, n.density_bias, n.alpha_spacing = 'softplus', -1.0, True
-    n.color_mode, n.opacity_grad_scale = 'residual', 0.0
+    n.color_mode, n.opacity_grad_scale, n.depth_weight = 'residual', 0.0, 0.1
     c.model.opacity_floor = 0.5
   elif variant == 'nerf_original':
     # The original's NeRF branch: ReLU density per sample, no spacing, C-MLP colour, detection gradient into
@@ -256,7 +256,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     n = c.nerf
     n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
     n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
-    n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs = 0.0, 10, -1
+    n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
     c.model.opacity_floor = 0.0
   elif variant == 'original':
     # The original's computation throughout (the released checkpoints' model), its NeRF branch included.

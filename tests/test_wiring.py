@@ -421,13 +421,16 @@ def test_nerf_only_training_raises_the_held_out_psnr(root):
 def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root):
   original = _tiny(root, 'nerf_original').nerf
   assert (original.density_activation, original.density_bias, original.alpha_spacing, original.color_mode,
-          original.opacity_grad_scale, original.variance_scale, original.n_importance) == ('relu', 0.0, False, 'mlp',
-                                                                                           1.0, 1.0, 0)
-  scannet = config_utils.load_config('configs/scannet.py').nerf
-  assert (scannet.density_activation, scannet.color_mode, scannet.opacity_grad_scale) == ('relu', 'mlp', 1.0)
+          original.opacity_grad_scale, original.variance_scale, original.n_importance,
+          original.depth_weight) == ('relu', 0.0, False, 'mlp', 1.0, 1.0, 0, 1.0)
+  scannet = config_utils.load_config('configs/scannet.py:depth').nerf
+  assert (scannet.density_activation, scannet.color_mode, scannet.opacity_grad_scale,
+          scannet.depth_weight) == ('relu', 'mlp', 1.0, 1.0)
   learns = config_utils.load_config('configs/scannet.py:nerf_learns')
   default = _tiny(root)
-  for key in ('density_activation', 'density_bias', 'alpha_spacing', 'color_mode', 'opacity_grad_scale'):
+  assert default.nerf.depth_weight == 0.1
+  for key in ('density_activation', 'density_bias', 'alpha_spacing', 'color_mode', 'opacity_grad_scale',
+              'depth_weight'):
     assert learns.nerf[key] == default.nerf[key], key
   assert learns.model.opacity_floor == default.model.opacity_floor == 0.5
   assert _tiny(root, 'nerf_original').model.opacity_floor == 0.0
