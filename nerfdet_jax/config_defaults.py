@@ -223,6 +223,8 @@ def base_config() -> ml_collections.ConfigDict:
                                         # nvs_novel_views views, each from its nvs_nearest_sources nearest frames)
   e.nvs_novel_views = 10                # the paper: 10 novel views per ScanNet scene
   e.nvs_nearest_sources = 50            # the paper: 50 source views
+  e.nvs_samples = 0                     # samples per ray when rendering whole views (0: nerf.n_samples, as in
+                                        # training; with nerf.alpha_spacing the field's alpha follows the spacing)
   e.visualize = 0                       # scenes drawn with --visualize
   e.center_grid = 'none'                # 'none' | 'cameras' | 'depth': place the grid on a custom capture
   e.visualize_views = 3                 # source views (evenly spread) drawn with boxes per pictured scene

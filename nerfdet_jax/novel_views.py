@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
+from nerfdet_jax import errors
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
 from nerfdet_jax import visualize as vis
@@ -26,9 +27,13 @@ NVS_PROTOCOLS = ('heldout', 'nearest')
 def make_render_fn(config: ml_collections.ConfigDict, model):
   """Jitted `(variables, scene_batch, target_index) -> dict(rgb [H, W, 3], depth [H, W], median_depth, opacity,
   valid)` that renders one held-out target view of ONE scene (batch with a leading axis of 1) with deterministic
-  samples, in chunks of config.nerf.render_chunk rays."""
+  samples (config.eval.nvs_samples per ray, or config.nerf.n_samples when 0), in chunks of config.nerf.render_chunk
+  rays."""
   n = config.nerf
   gmlp = gmlp_lib.from_config(n)
+  n_samples = int(config.eval.nvs_samples) or n.n_samples
+  if n_samples < 2:
+    raise errors.ConfigError(f'config.eval.nvs_samples must be 0 (nerf.n_samples) or >= 2, got {n_samples}.')
 
   def render(variables, batch, target_index):
     outputs = model.apply(variables, batch, train=False, render=False, return_fields=True)
@@ -37,7 +42,7 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
     intr = batch['target_intrinsics'][0, target_index].astype(jnp.float32)
     w2c = batch['target_world2cam'][0, target_index].astype(jnp.float32)
     return rendering.render_image(
-        field_fn, intr, w2c, batch['target_images'].shape[2:4], n.near, n.far, n.n_samples,
+        field_fn, intr, w2c, batch['target_images'].shape[2:4], n.near, n.far, n_samples,
         fields['images'][0], fields['features'][0], fields['world2cam'][0], fields['intrinsics'][0],
         config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),

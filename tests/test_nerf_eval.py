@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from nerfdet_jax import config_utils
+from nerfdet_jax import errors
 from nerfdet_jax import eval_lib
 from nerfdet_jax import novel_views
 from nerfdet_jax import nerf_bounds
@@ -136,6 +137,27 @@ def test_evaluate_novel_views_averages_per_scene(tiny, tmp_path):
   np.testing.assert_allclose(results['nvs_nearest_psnr'], np.mean(per_scene), rtol=1e-4)
   np.testing.assert_allclose(results['nvs_nearest_median_depth_rmse'], np.mean(per_scene_median), rtol=1e-4)
   assert len(list(tmp_path.glob('nvs/*_novel1_view0.png'))) == tiny.data.synthetic.num_val_scenes
+
+
+def test_novel_views_render_with_the_evaluation_sample_count(tiny):
+  """config.eval.nvs_samples renders whole views with another sample count than training's (0: the same)."""
+  model = train_lib.create_model(tiny)
+  variables = train_lib.init_variables(tiny, model)
+  example = next(iter(pipeline.novel_view_examples(tiny, 'validation', 1, 3)))[0]
+  batch = {k: jnp.asarray(np.asarray(v)[None]) for k, v in example.items() if k != 'scene_id'}
+
+  def rendered(samples):
+    config = config_utils.load_config('configs/synthetic.py:tiny', {
+        'data.root': tiny.data.root, 'data.data_dir': tiny.data.data_dir, 'eval.nvs_samples': samples})
+    return jax.device_get(novel_views.make_render_fn(config, model)(variables, batch, 0))
+
+  default, same, more = rendered(0), rendered(tiny.nerf.n_samples), rendered(3 * tiny.nerf.n_samples)
+  np.testing.assert_array_equal(same['rgb'], default['rgb'])
+  assert not np.allclose(more['depth'], default['depth'])
+  # The samples span [near, far] either way: the expected depths stay inside it.
+  assert np.all((more['depth'] >= tiny.nerf.near - 1e-5) & (more['depth'] <= tiny.nerf.far + 1e-5))
+  with pytest.raises(errors.ConfigError, match='nvs_samples'):
+    rendered(1)
 
 
 def test_second_evaluation_compiles_nothing(tiny, tmp_path):
