@@ -72,7 +72,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   m.opacity_floor = 0.5
   # Depth supervision (`:depth`) at a tenth of the original's weight (1): at 1 the L1 in metres drowns the summed
   # squared colour error (seed 0, 576 steps: 23.5 dB on the held-out views, mAP@0.25 0.521); at 0.1 the held-out
-  # depth is nearly as good and the colour and the detector keep up (25.3 dB, 0.611; docs/nerf_branch.md).
+  # depth is nearly as good (0.41 against 0.37 m) and the colour comes back (25.3 dB; mAP@0.25 0.611 against the
+  # default's 0.556 at the same seed and machine; docs/nerf_branch.md).
   n.depth_weight = 0.1
 
   h.nms_pre = 500
