@@ -41,7 +41,7 @@ BEST_METRIC = 'mAP_0.25'
 # live, and how long to train and how often to evaluate. Any other difference (model, data, optimiser, schedule)
 # makes the checkpoint incompatible.
 RESUMABLE_PREFIXES = ('runtime.', 'eval.', 'data.root', 'data.data_dir', 'model.backbone.pretrained',
-                      'train.num_steps', 'train.eval_every_epochs', 'train.eval_max_scenes')
+                      'train.num_steps', 'train.eval_every_epochs', 'train.eval_max_scenes', 'train.eval_at_end')
 # Fields that change the parameter tree or what a parameter means: eval refuses a --config that differs here.
 MODEL_PREFIXES = ('model.', 'nerf.', 'data.class_names', 'data.image_size')
 # Saved configs of older runs: fields that moved (old name -> new name) and fields now derived from others.

@@ -195,6 +195,8 @@ def base_config() -> ml_collections.ConfigDict:
   t.num_steps = -1                      # -1: derived from optim.epochs, data.repeat, dataset size, global batch
   t.eval_every_epochs = 1               # periodic evaluation; 0 = only at the end
   t.eval_max_scenes = -1                # -1: the whole validation split
+  t.eval_at_end = True                  # also evaluate at the last step (False: only every eval_every_epochs, e.g.
+                                        # a run that only needs its checkpoints; a resumed run may change it)
 
   # ------------------------------------------------------------------ runtime
   # Where and how a run executes, not what it learns: a run resumes with any of these changed (the resume check

@@ -390,7 +390,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict
       if at_checkpoint:
         checkpoints.save(step, state, data_iter)
         last_good = checkpoints.path(step)
-      if (eval_every and step % eval_every == 0) or step == total_steps:
+      if (eval_every and step % eval_every == 0) or (step == total_steps and t.eval_at_end):
         results = _evaluate_and_keep_best(config, evaluator, state, workdir, step, checkpoints, logger)
   finally:
     progress.close()

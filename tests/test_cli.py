@@ -160,7 +160,10 @@ def _free_port() -> int:
 
 
 def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
-  flags = ('--config.train.num_steps=2', '--config.runtime.checkpoint_every=2', '--config.runtime.log_every=1')
+  # No evaluation at the end (`train.eval_at_end`): this test compares parameters and losses, and the evaluation
+  # would be compiled in each of the three processes.
+  flags = ('--config.train.num_steps=2', '--config.runtime.checkpoint_every=2', '--config.runtime.log_every=1',
+           '--config.train.eval_at_end=False')
   _train(tmp_path / 'one', data_flags, *flags, '--config.runtime.cpu_devices=2')
   port = _free_port()
   procs = []
@@ -192,6 +195,9 @@ def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
   ref = [json.loads(l)['train/total'] for l in (tmp_path / 'one' / 'metrics.jsonl').read_text().splitlines()
          if 'train/total' in json.loads(l)]
   np.testing.assert_allclose(losses, ref, rtol=1e-4)
+  assert not (tmp_path / 'one' / 'eval').exists() and not (tmp_path / 'two' / 'eval').exists()
+  assert not any('val/' in key for line in (tmp_path / 'two' / 'metrics.jsonl').read_text().splitlines()
+                 for key in json.loads(line))
 
 
 def _user_error(result) -> str:
