@@ -13,7 +13,7 @@ import os
 
 import ml_collections
 
-from nerfdet_jax.config_defaults import apply_variants, base_config
+from nerfdet_jax.config_defaults import apply_common_variant, apply_variants, base_config
 from nerfdet_jax.data import synthetic
 
 
@@ -59,22 +59,15 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   n.color_width = 32
   n.n_rays = 512
   n.n_samples = 32
-  # The NeRF branch that learns the rooms (README, "What the NeRF branch learns"; `:nerf_original` restores the
-  # original's choices): a density that starts transparent and is integrated over the sample spacing, the
-  # colour as a learnt correction on top of the sources' mean colour, the detection loss kept off the G-MLP, and
-  # the gate floored at 0.5 (the neck reads (0.5 + 0.5 alpha) V: the original's alpha V hides the object
-  # interiors the NeRF branch never sees and costs 4-7 points of mAP@0.25 here).
-  n.density_activation = 'softplus'
-  n.density_bias = -1.0
-  n.alpha_spacing = True
-  n.color_mode = 'residual'
-  n.opacity_grad_scale = 0.0
-  m.opacity_floor = 0.5
-  # Depth supervision (`:depth`) at a tenth of the original's weight (1): at 1 the L1 in metres drowns the summed
-  # squared colour error (seed 0, 576 steps: 23.5 dB on the held-out views, mAP@0.25 0.521); at 0.1 the held-out
-  # depth is nearly as good (0.41 against 0.37 m) and the colour comes back (25.3 dB; mAP@0.25 0.611 against the
-  # default's 0.556 at the same seed and machine; docs/nerf_branch.md).
-  n.depth_weight = 0.1
+  # The NeRF branch that learns the rooms (`:nerf_learns`, whose comments say what each switch does and the README
+  # "What the NeRF branch learns" what each was measured to do; `:nerf_original` restores the original's): a
+  # density that starts transparent and is integrated over the sample spacing, the colour as a learnt correction
+  # on top of the sources' mean colour, the detection loss kept off the G-MLP, the gate floored at 0.5 (the
+  # original's alpha V hides the object interiors the NeRF branch never sees and costs 4-7 points of mAP@0.25
+  # here), and depth supervision (`:depth`) at a tenth of the original's weight (at 1 the L1 in metres drowns the
+  # summed squared colour error: 23.5 dB on the held-out views at seed 0 against 25.3 dB at 0.1, the held-out
+  # depth 0.37 against 0.41 m; docs/nerf_branch.md).
+  apply_common_variant(c, 'nerf_learns')
 
   h.nms_pre = 500
   h.max_outputs = 200

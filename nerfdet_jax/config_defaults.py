@@ -249,7 +249,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     c.model.detector = False
   elif variant == 'nerf_learns':
     # The NeRF branch of the synthetic default on any dataset (README, "What the NeRF branch learns"), with its
-    # floored gate.
+    # floored gate and its depth weight (0.1, used with `depth`); configs/synthetic.py applies it.
     n = c.nerf
     n.density_activation, n.density_bias, n.alpha_spacing = 'softplus', -1.0, True
     n.color_mode, n.opacity_grad_scale, n.depth_weight = 'residual', 0.0, 0.1
