@@ -144,6 +144,9 @@ def base_config() -> ml_collections.ConfigDict:
   n.variance_scale = 1.0                # k in the G-MLP input exp(-k var) (original: 1)
   n.rgb_variance_scale = 0.0            # > 0: the colour channels' own k (variance_scale then scales only the
                                         # features); 0: variance_scale for every channel (original: 0)
+  n.contrast_radius = 0                 # > 0: the G-MLP also reads `lifting.variance_contrast` of the colour
+                                        # variance, over +-radius samples along each ray and +-radius voxels along
+                                        # each grid axis (a comparison with the points around; original: 0, none)
   n.alpha_spacing = False               # alpha = 1 - exp(-sigma delta), delta the samples' spacing in metres on
                                         # rays and the mean voxel edge at voxels (original: False, delta = 1)
   n.n_importance = 0                    # coarse-to-fine: samples per ray placed by the coarse weights, rendered
@@ -261,6 +264,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
     n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
     n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
+    n.contrast_radius = 0
     c.model.opacity_floor = 0.0
   elif variant == 'original':
     # The original's computation throughout (the released checkpoints' model), its NeRF branch included.

@@ -217,10 +217,60 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
   return stats, count
 
 
+# Added to both sides of the variance ratio of `variance_contrast`: a colour variance (of values in [0, 1]) below
+# this, a standard deviation of 0.01 (2.6 grey levels), counts as consistent (JPEG noise, untextured surfaces).
+CONTRAST_FLOOR = 1e-4
+
+
+def rgb_variance(stats: Array, n_views: Array, variance_scale: VarianceScale = 1.0) -> Array:
+  """The colour variance of each point, averaged over R, G and B, read back from `view_statistics` output.
+
+  Args:
+    stats: [..., F] `view_statistics` statistics (exp(-k var) of the colours at [F/2 : F/2 + 3]).
+    n_views: [...] the views that observe each point.
+    variance_scale: the k the statistics were computed with (its colour k for a pair).
+
+  Returns:
+    [...] float32: mean over the channels of -log(exp(-k var)) / k; 1 (four times the largest variance values
+    in [0, 1] can have) where no view observes the point, so that such a point is never a local minimum.
+  """
+  k_rgb = variance_scale[0] if isinstance(variance_scale, (tuple, list)) else variance_scale
+  half = stats.shape[-1] // 2
+  exp_neg_var = stats[..., half:half + 3].astype(jnp.float32)
+  variance = -jnp.log(jnp.maximum(exp_neg_var, 1e-30)) / k_rgb
+  return jnp.where(n_views > 0, jnp.mean(variance, axis=-1), 1.0)
+
+
+def variance_contrast(variance: Array, radius: int, floor: float = CONTRAST_FLOOR) -> Array:
+  """How close each point is to the most view-consistent point around it: (min_w var + f) / (var + f).
+
+  The minimum runs over a window of +-`radius` positions along every axis of `variance` (one axis: the samples of
+  a ray; three: the voxel grid), clipped at the borders. The ratio is 1 where the point is the window's lowest
+  variance (a surface seen by the sources lies at a local minimum of the colour variance along the rays through
+  it) and falls towards 0 where a nearby point is far more consistent. The per-point statistics cannot express
+  this comparison; `view_statistics` followed by this gives the G-MLP one input that can. Computed from the
+  images alone, so no gradient flows through it.
+
+  Args:
+    variance: [S] or [X, Y, Z] (any rank) colour variances, e.g. `rgb_variance`.
+    radius: window half-width in positions (>= 1).
+    floor: added to numerator and denominator (`CONTRAST_FLOOR`).
+
+  Returns:
+    float32 array of variance's shape in (0, 1].
+  """
+  if radius < 1:
+    raise ValueError(f'variance_contrast needs radius >= 1, got {radius}.')
+  variance = jax.lax.stop_gradient(variance.astype(jnp.float32))
+  window = (2 * radius + 1,) * variance.ndim
+  lowest = jax.lax.reduce_window(variance, jnp.inf, jax.lax.min, window, (1,) * variance.ndim, 'SAME')
+  return (lowest + floor) / (variance + floor)
+
+
 def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, images: Array, features: Array,
                   world2cam: Array, intrinsics: Array, feature_stride: float, *,
                   variance_scale: VarianceScale = 1.0, spacing: float | None = None,
-                  remat: bool = True) -> tuple[Array, Array]:
+                  contrast_radius: int = 0, remat: bool = True) -> tuple[Array, Array]:
   """Opacity of each voxel point from the shared G-MLP density: alpha = 1 - exp(-sigma * spacing).
 
   No sigmoid and no temperature, as the original (which has no spacing: `spacing=None` means 1); gradients are
@@ -235,6 +285,8 @@ def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, im
     images, features, world2cam, intrinsics, feature_stride, variance_scale, remat: as `view_statistics`.
     spacing: the length (metres) over which a voxel's density is integrated, e.g. the NeRF samples' spacing so
       that a voxel and a ray sample at the same point get the same alpha; None: alpha = 1 - exp(-sigma).
+    contrast_radius: > 0: the statistics get one more channel, `variance_contrast` of the colour variance over
+      +-radius voxels along each grid axis (points must then be the grid, [X, Y, Z, 3]); 0: none (the original).
 
   Returns:
     alpha: [X, Y, Z] float32 in [0, 1).
@@ -244,6 +296,12 @@ def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, im
   flat_points = jnp.reshape(points, (-1, 3))
   stats, n_views = view_statistics(flat_points, images, features, world2cam, intrinsics, feature_stride,
                                    variance_scale=variance_scale, remat=remat)
+  if contrast_radius > 0:
+    if len(lead_shape) != 3:
+      raise ValueError(f'contrast_radius needs the voxel grid as points [X, Y, Z, 3], got shape {points.shape}.')
+    variance = jnp.reshape(rgb_variance(stats, n_views, variance_scale), lead_shape)
+    contrast = variance_contrast(variance, contrast_radius)
+    stats = jnp.concatenate([stats, jnp.reshape(contrast, (-1, 1))], axis=-1)
   sigma = jnp.reshape(density_fn(flat_points, stats), (-1,)).astype(jnp.float32)
   if spacing is not None:
     sigma = sigma * spacing

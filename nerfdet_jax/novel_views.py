@@ -46,7 +46,8 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
         fields['images'][0], fields['features'][0], fields['world2cam'][0], fields['intrinsics'][0],
         config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
-        spacing=n.alpha_spacing, n_importance=n.n_importance, **nerfdet.ray_options(config))
+        spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius,
+        **nerfdet.ray_options(config))
 
   return jax.jit(render)
 

@@ -254,7 +254,8 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
                world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
                min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0, spacing: bool = False,
                fine_u: Array | None = None, original_hw: Sequence[int] | None = None,
-               depth_bounds: tuple[Array, Array] | None = None, remat: bool = True) -> dict[str, Array]:
+               depth_bounds: tuple[Array, Array] | None = None, contrast_radius: int = 0,
+               remat: bool = True) -> dict[str, Array]:
   """Renders ONE ray from the source views: view statistics at its samples -> field -> volume rendering.
 
   With `fine_u` (coarse-to-fine, one shared field as the original's unused fine pass would have it), the coarse
@@ -280,6 +281,9 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     original_hw: the unpadded image size: the statistics are then the original's
       (`lifting.original_ray_statistics`; `features` sliced to original_hw // stride, `variance_scale` unused).
     depth_bounds: as `volume_render`.
+    contrast_radius: > 0: the field's statistics get one more channel, `lifting.variance_contrast` of the colour
+      variance over +-radius samples along the ray (over all samples in depth order with fine_u); 0: none (the
+      original). Not with original_hw.
 
   Returns:
     dict(rgb [3], depth [], median_depth [], opacity [], weights [S (+ Sf)], distortion [] (`distortion` of the
@@ -297,7 +301,14 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
                                                variance_scale=variance_scale, remat=remat)
     return points, stats, n_views
 
-  def composite(ts, points, stats):
+  if contrast_radius > 0 and original_hw is not None:
+    raise ValueError('contrast_radius needs the statistics of lifting.view_statistics, not the original\'s '
+                     '(original_hw).')
+
+  def composite(ts, points, stats, n_views):
+    if contrast_radius > 0:
+      contrast = lifting.variance_contrast(lifting.rgb_variance(stats, n_views, variance_scale), contrast_radius)
+      stats = jnp.concatenate([stats, contrast[:, None]], axis=-1)
     sigma, rgb = field_fn(points, stats, direction)
     out = volume_render(sigma, rgb, ts, sample_spacing(ts, direction) if spacing else None, depth_bounds)
     steps = jnp.diff(ts.astype(jnp.float32))
@@ -305,16 +316,16 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     return out
 
   points, stats, n_views = statistics(t)
-  out = composite(t, points, stats)
+  out = composite(t, points, stats, n_views)
   observed = n_views >= min_views
   if fine_u is not None:
     fine_t = sample_pdf(0.5 * (t[1:] + t[:-1]), out['weights'][1:-1], fine_u)
-    fine_points, fine_stats, _ = statistics(fine_t)
+    fine_points, fine_stats, fine_views = statistics(fine_t)
     order = jnp.argsort(jnp.concatenate([t, fine_t]))
     all_t = jnp.concatenate([t, fine_t])[order]
     coarse = out
     out = composite(all_t, jnp.concatenate([points, fine_points])[order],
-                    jnp.concatenate([stats, fine_stats])[order])
+                    jnp.concatenate([stats, fine_stats])[order], jnp.concatenate([n_views, fine_views])[order])
     out['coarse_rgb'], out['coarse_depth'] = coarse['rgb'], coarse['depth']
   out['observed'] = observed
   out['valid'] = jnp.sum(observed) >= min_observed_samples
@@ -325,7 +336,7 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
                 world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
                 min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0, spacing: bool = False,
                 fine_u: Array | None = None, original_hw: Sequence[int] | None = None,
-                batch_depth_clamp: bool = False, remat: bool = True) -> dict[str, Array]:
+                batch_depth_clamp: bool = False, contrast_radius: int = 0, remat: bool = True) -> dict[str, Array]:
   """`render_ray` vmapped over rays (the source views are shared, not copied per ray).
 
   `field_fn` must be a pure function of arrays so that vmap applies; close it over the parameters:
@@ -349,7 +360,8 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
   def one_ray(origin, direction, ray_t, ray_u):
     return render_ray(field_fn, origin, direction, ray_t, images, features, world2cam, intrinsics,
                       feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
-                      spacing=spacing, fine_u=ray_u, original_hw=original_hw, depth_bounds=bounds, remat=remat)
+                      spacing=spacing, fine_u=ray_u, original_hw=original_hw, depth_bounds=bounds,
+                      contrast_radius=contrast_radius, remat=remat)
 
   u_axis = None if fine_u is None or fine_u.ndim == 1 else 0
   return jax.vmap(one_ray, in_axes=(0, 0, 0 if t.ndim == 2 else None, u_axis))(origins, directions, t, fine_u)
@@ -360,7 +372,7 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
                  source_intrinsics: Array, feature_stride: float, chunk: int, margin: int = 0,
                  min_views: int = 2, min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0,
                  spacing: bool = False, n_importance: int = 0, original_hw: Sequence[int] | None = None,
-                 pixel_offset: float = 0.0) -> dict[str, Array]:
+                 pixel_offset: float = 0.0, contrast_radius: int = 0) -> dict[str, Array]:
   """Renders every pixel of one (target) view with deterministic samples, `chunk` rays at a time.
 
   Rays go through the pixel centres of the margin-cropped image (u in [margin, W - margin), v likewise); chunks
@@ -380,6 +392,7 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
     n_importance: fine samples per ray on `importance_grid` (0: the coarse samples only).
     original_hw: as `render_ray`.
     pixel_offset: added to the pixel coordinates of the rays (the original's 0.5).
+    contrast_radius: as `render_ray`.
 
   Returns:
     dict(rgb [H', W', 3], depth [H', W'], median_depth [H', W'] (`volume_render`), opacity [H', W'],
@@ -400,7 +413,7 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
   def one_ray(ray):
     out = render_ray(field_fn, ray[0], ray[1], t, images, features, source_world2cam, source_intrinsics,
                      feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
-                     spacing=spacing, fine_u=fine_u, original_hw=original_hw)
+                     spacing=spacing, fine_u=fine_u, original_hw=original_hw, contrast_radius=contrast_radius)
     return {key: out[key] for key in ('rgb', 'depth', 'median_depth', 'opacity', 'valid')}
 
   out = jax.lax.map(one_ray, (origins, directions), batch_size=chunk)

@@ -381,3 +381,91 @@ def test_variance_scale_and_voxel_spacing_by_hand():
                                    variance_scale=40.0, spacing=0.25)
   sigma = np.asarray(scaled, np.float64).sum(-1)
   np.testing.assert_allclose(alpha, 1 - np.exp(-0.25 * sigma), rtol=1e-5, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------- variance contrast
+
+
+def _window_min_np(values, radius):
+  """Minimum over the +-radius box around each position, clipped at the borders (a plain loop)."""
+  out = np.empty_like(values)
+  for index in np.ndindex(values.shape):
+    box = tuple(slice(max(0, i - radius), i + radius + 1) for i in index)
+    out[index] = values[box].min()
+  return out
+
+
+def test_variance_contrast_by_hand_and_against_a_loop():
+  floor = lifting.CONTRAST_FLOOR
+  variance = np.array([0.5, 0.01, 0.2, 0.2, 0.0], np.float32)
+  # radius 1: window minima 0.01, 0.01, 0.01, 0.0, 0.0
+  want = (np.array([0.01, 0.01, 0.01, 0.0, 0.0]) + floor) / (variance.astype(np.float64) + floor)
+  np.testing.assert_allclose(lifting.variance_contrast(jnp.asarray(variance), 1), want, rtol=1e-6)
+  # radius 2 reaches the 0 from position 2 on, and the 0.01 from 0 and 1.
+  want2 = (np.array([0.01, 0.01, 0.0, 0.0, 0.0]) + floor) / (variance.astype(np.float64) + floor)
+  np.testing.assert_allclose(lifting.variance_contrast(jnp.asarray(variance), 2), want2, rtol=1e-6)
+  rng = np.random.default_rng(3)
+  grid = rng.exponential(0.01, (4, 5, 3)).astype(np.float32)
+  for radius in (1, 2):
+    got = np.asarray(lifting.variance_contrast(jnp.asarray(grid), radius))
+    want = (_window_min_np(grid, radius) + floor) / (grid + floor)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    assert np.all((got > 0) & (got <= 1)) and got.reshape(-1)[np.argmin(grid)] == 1.0
+  # Computed from the images alone: no gradient through it.
+  grad = jax.grad(lambda v: jnp.sum(lifting.variance_contrast(v, 1)))(jnp.asarray(grid))
+  assert np.all(np.asarray(grad) == 0)
+  with pytest.raises(ValueError, match='radius >= 1'):
+    lifting.variance_contrast(jnp.asarray(grid), 0)
+
+
+def _rgb_variance_naive(points, images, world2cam, intrinsics):
+  """Per point: the population variance of the observed views' bilinear RGB samples, averaged over R, G, B
+  (None where no view sees the point)."""
+  height, width = images.shape[1:3]
+  out = []
+  for point in points:
+    samples = []
+    for view in range(len(images)):
+      uv, depth = _project_np(point[None], world2cam[view], intrinsics[view])
+      u, v = uv[0]
+      if 0 <= u <= width - 1 and 0 <= v <= height - 1 and depth[0] > 0:
+        samples.append(_bilinear_np(images[view], u, v))
+    out.append(np.stack(samples).var(0).mean() if samples else None)
+  return out
+
+
+@pytest.mark.parametrize('variance_scale', [1.0, (50.0, 1.0)])
+def test_rgb_variance_reads_back_the_statistics(variance_scale):
+  features, world2cam, intrinsics, points = _scene(3, 12, 16, 2, 24, seed=5, stride=2)
+  images = np.random.default_rng(6).uniform(size=(3, 12, 16, 3)).astype(np.float32)
+  stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, 2,
+                                           variance_scale=variance_scale)
+  got = np.asarray(lifting.rgb_variance(stats, n_views, variance_scale))
+  want = _rgb_variance_naive(points, images, world2cam, intrinsics)
+  assert any(w is None for w in want) and sum(w is not None for w in want) > 10
+  for g, w in zip(got, want):
+    if w is None:
+      assert g == 1.0                  # unseen: never a local minimum
+    else:
+      np.testing.assert_allclose(g, w, rtol=2e-3, atol=2e-6)
+
+
+def test_voxel_opacity_with_the_variance_contrast():
+  stride = 2
+  features, world2cam, intrinsics, points = _scene(3, 12, 16, 2, 24, seed=11, stride=stride)
+  images = np.random.default_rng(12).uniform(size=(3, 12, 16, 3)).astype(np.float32)
+  grid = points.reshape(2, 3, 4, 3)
+  seen_before = lambda p, s: 5.0 * s[:, -1]
+  alpha, _ = lifting.voxel_opacity(seen_before, grid, images, features, world2cam, intrinsics, stride,
+                                   contrast_radius=1)
+  variance = np.array([1.0 if w is None else w for w in _rgb_variance_naive(points, images, world2cam,
+                                                                            intrinsics)]).reshape(2, 3, 4)
+  contrast = (_window_min_np(variance, 1) + lifting.CONTRAST_FLOOR) / (variance + lifting.CONTRAST_FLOOR)
+  np.testing.assert_allclose(alpha, 1 - np.exp(-5.0 * contrast), rtol=2e-3, atol=1e-6)
+  # The other channels are the statistics as before.
+  widths = []
+  lifting.voxel_opacity(lambda p, s: widths.append(s.shape[-1]) or s[:, 0], grid, images, features, world2cam,
+                        intrinsics, stride, contrast_radius=1)
+  assert widths == [2 * (3 + 2) + 1]
+  with pytest.raises(ValueError, match='voxel grid'):
+    lifting.voxel_opacity(seen_before, points, images, features, world2cam, intrinsics, stride, contrast_radius=1)

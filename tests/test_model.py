@@ -2,12 +2,15 @@
 branch on, and the R50 parameter count against the original's layer list
 (docs/conventions.md)."""
 
+import copy
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from nerfdet_jax import config_utils
+from nerfdet_jax import errors
 from nerfdet_jax import objective
 from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
@@ -79,6 +82,29 @@ def test_gmlp_parameter_tree_is_one_shared_tree(tmp_path):
     no_nerf.model.use_opacity = True
   density_only = train_lib.init_variables(no_nerf, abstract=True)['params']['gmlp']
   assert set(density_only) == {'trunk_0', 'trunk_1', 'trunk_2', 'trunk_3', 'sigma_head'}
+
+
+def test_variance_contrast_widens_the_gmlp_input_on_both_paths(tiny):
+  """nerf.contrast_radius adds one statistic: the G-MLP's input grows by one, and the whole forward pass (voxel
+  opacity and rays) traces with it; the original's statistics refuse it."""
+  config, batch = copy.deepcopy(tiny[0]), tiny[1]      # the module's config stays as it is
+  with config.unlocked():
+    config.nerf.contrast_radius = 1
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model, abstract=True)
+  params = variables['params']['gmlp']
+  assert params['trunk_0']['kernel'].shape[0] == 63 + 2 * (3 + 8) + 1
+  assert params['sigma_head']['kernel'].shape[0] == 32 + 63 + 2 * (3 + 8) + 1
+  rngs = {'nerf': jax.random.key(0)}
+  outputs = jax.eval_shape(lambda v, b: model.apply(v, b, train=True, render=True, rngs=rngs,
+                                                    mutable=['batch_stats'])[0], variables, batch)
+  assert outputs['alpha'].shape == batch['origin'].shape[:1] + tuple(config.model.n_voxels)
+  assert outputs['nerf']['rgb'].shape[-1] == 3
+  with config.unlocked():
+    config.model.original.ray_statistics = True
+  with pytest.raises(errors.ConfigError, match='contrast_radius'):
+    jax.eval_shape(lambda v, b: train_lib.create_model(config).apply(v, b, train=False, render=False),
+                   variables, batch)
 
 
 def _conv(cin, cout, k, bias=False):

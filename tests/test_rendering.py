@@ -489,3 +489,47 @@ def test_render_ray_coarse_to_fine_finds_a_thin_wall():
   assert 1.89 <= float(fine['depth']) <= 1.96, float(fine['depth'])
   assert 1.89 <= float(fine['median_depth']) <= 2.0 and float(plain['median_depth']) == 2.0
   assert float(fine['opacity']) > 0.99
+
+
+def _window_min_1d(values, radius):
+  return np.array([values[max(0, i - radius):i + radius + 1].min() for i in range(len(values))])
+
+
+def test_render_ray_variance_contrast_along_the_ray():
+  """With contrast_radius the field reads one more statistic per sample: the colour variance's contrast over
+  +-radius samples of its ray (computed here from the statistics by a loop); with fine samples, over all samples in
+  depth order. The image statistics are random, so the variance varies along the ray."""
+  images, features, world2cam, intrinsics, stride = _sources()
+  origin = np.array([0.1, -0.2, -1.0], np.float32)
+  direction = np.array([0.05, 0.02, 1.0], np.float32)
+  t = np.linspace(0.5, 3.0, 17).astype(np.float32)
+
+  def field_fn(points, stats, ray_direction):
+    return 3.0 * stats[:, -1], stats[:, :3] + 0.0 * ray_direction
+
+  render = lambda ts, radius, u=None: jax.jit(lambda: rendering.render_ray(
+      field_fn, origin, direction, ts, images, features, world2cam, intrinsics, stride, fine_u=u,
+      contrast_radius=radius))()
+  out = render(t, 2)
+  points = origin[None] + t[:, None] * direction[None]
+  stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride)
+  variance = np.asarray(lifting.rgb_variance(stats, n_views), np.float64)
+  seen = np.asarray(n_views) > 0              # the last samples leave the sources' views: variance 1 there
+  assert np.ptp(variance[seen]) > 1e-3 and 0 < np.sum(~seen) < len(t) and np.all(variance[~seen] == 1.0)
+  contrast = (_window_min_1d(variance, 2) + lifting.CONTRAST_FLOOR) / (variance + lifting.CONTRAST_FLOOR)
+  assert 0.0 < contrast.min() < 0.5 and contrast.max() == 1.0
+  rgb, depth, weights = _render_np(3.0 * contrast, np.asarray(stats[:, :3], np.float64), t)
+  np.testing.assert_allclose(out['rgb'], rgb, rtol=1e-4, atol=1e-6)
+  np.testing.assert_allclose(out['depth'], depth, rtol=1e-4)
+  np.testing.assert_allclose(out['weights'], weights, rtol=1e-4, atol=1e-7)
+  # Coarse to fine: the fine rendering is the plain rendering of the merged, sorted samples.
+  fine_u = rendering.importance_grid(8)
+  fine = render(t, 2, fine_u)
+  fine_t = rendering.sample_pdf(0.5 * (t[1:] + t[:-1]), out['weights'][1:-1], fine_u)
+  merged = render(np.sort(np.concatenate([t, np.asarray(fine_t)])), 2)
+  np.testing.assert_allclose(fine['rgb'], merged['rgb'], rtol=1e-5, atol=1e-7)
+  np.testing.assert_allclose(fine['depth'], merged['depth'], rtol=1e-5)
+  np.testing.assert_allclose(fine['coarse_rgb'], out['rgb'], rtol=1e-6)
+  with pytest.raises(ValueError, match='original'):
+    rendering.render_ray(field_fn, origin, direction, t, images, features, world2cam, intrinsics, stride,
+                         original_hw=(24, 32), contrast_radius=1)

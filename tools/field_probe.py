@@ -51,7 +51,7 @@ def main(argv):
     config.runtime.worker_count = 0
   n, stride = config.nerf, int(config.model.feature_stride)
   mlp = gmlp_lib.from_config(n)
-  params = gmlp_lib.init_params(mlp, jax.random.key(_SEED.value), 12, True)
+  params = gmlp_lib.init_params(mlp, jax.random.key(_SEED.value), 12 + (1 if n.contrast_radius > 0 else 0), True)
   tx = optax.adam(config.optim.lr)
   opt_state = tx.init(params)
   field = lambda p: functools.partial(gmlp_lib.field_fn, mlp, p)
@@ -70,7 +70,8 @@ def main(argv):
       out = rendering.render_rays(field(p), rays['origins'], rays['directions'], t, images,
                                   pooled(images, stride), batch['world2cam'], batch['intrinsics'], stride,
                                   n.min_views, n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
-                                  spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays))
+                                  spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays),
+                                  contrast_radius=n.contrast_radius)
       return sum(losses.photometric_loss(out[key], rays['rgb'], out['valid'])
                  for key in ('rgb', 'coarse_rgb') if key in out)
 
@@ -86,7 +87,7 @@ def main(argv):
         n.near, n.far, n.n_samples, images, pooled(images, stride), batch['world2cam'], batch['intrinsics'],
         stride, n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
-        spacing=n.alpha_spacing, n_importance=n.n_importance)
+        spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius)
 
   def evaluate(params, scenes):
     values = []

@@ -108,8 +108,9 @@ def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
 
 
 def stats_dim(config: ml_collections.ConfigDict) -> int:
-  """Width of the per-point view statistics: [rgb mean, feature mean, rgb exp(-var), feature exp(-var)]."""
-  return 2 * (3 + config.nerf.feature_channels)
+  """Width of the per-point view statistics: [rgb mean, feature mean, rgb exp(-var), feature exp(-var)] and, with
+  `nerf.contrast_radius` > 0, the variance contrast."""
+  return 2 * (3 + config.nerf.feature_channels) + (1 if config.nerf.contrast_radius > 0 else 0)
 
 
 class NeRFDet(nn.Module):
@@ -175,6 +176,10 @@ class NeRFDet(nn.Module):
     outputs: dict[str, Any] = {'count': count}
     field_fn = density_fn = None
     if self.uses_gmlp():
+      if n.contrast_radius > 0 and (original.voxel_statistics or original.ray_statistics):
+        raise errors.ConfigError(
+            f'config.nerf.contrast_radius={n.contrast_radius} reads the statistics of lifting.view_statistics; '
+            'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
       # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
       if n.feature_channels > 0:
         mapping = nn.Dense(n.feature_channels, name='mapping')
@@ -212,7 +217,8 @@ class NeRFDet(nn.Module):
       else:
         opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride,
                                                                variance_scale=gmlp_lib.variance_scales(n),
-                                                               spacing=voxel_spacing)[0]
+                                                               spacing=voxel_spacing,
+                                                               contrast_radius=n.contrast_radius)[0]
       alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics)
       outputs['alpha'] = alpha
       # The detection loss's gradient reaches the G-MLP through alpha scaled (0: not at all).
@@ -297,7 +303,8 @@ class NeRFDet(nn.Module):
                                   stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples,
                                   variance_scale=gmlp_lib.variance_scales(n), spacing=n.alpha_spacing, fine_u=fine_u,
                                   original_hw=options['original_hw'],
-                                  batch_depth_clamp=self.config.model.original.batch_depth_clamp)
+                                  batch_depth_clamp=self.config.model.original.batch_depth_clamp,
+                                  contrast_radius=n.contrast_radius)
       valid = out['valid']
       if use_depth:
         valid = valid & (rays['depth'] > 0)
