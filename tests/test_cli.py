@@ -63,19 +63,28 @@ RESUME_FLAGS = ('--config.runtime.checkpoint_every=2', '--config.runtime.log_eve
 
 @pytest.fixture(scope='module')
 def resumed_run(tmp_path_factory, data_flags):
-  """A run stopped cleanly after 3 steps, then resumed by the same command with 6 steps."""
+  """A run stopped cleanly after 3 steps (evaluating at its end), then resumed by the same command with 6 steps
+  (without the final evaluation, which eval.py then runs). Also returns the parameters and the loss of its step 2,
+  the one-process reference of the two-process test (the checkpoint of step 2 is gone once the run has resumed)."""
   workdir = tmp_path_factory.mktemp('cli_run') / 'run'
   # The lock file of a run that was killed (no process holds it): stale, so the run takes it over.
   workdir.mkdir()
   (workdir / ckpt_lib.LOCK_FILE).write_text('host elsewhere, pid 999999, since 2026-01-01 00:00:00\n')
   first = _train(workdir, data_flags, '--config.train.num_steps=3', *RESUME_FLAGS)
   listing = sorted(os.listdir(workdir / 'checkpoints'), key=int)
-  second = _train(workdir, data_flags, '--config.train.num_steps=6', *RESUME_FLAGS)
-  return workdir, first, second, listing
+  step2 = dict(_params(workdir, 2), losses=_logged_losses(workdir))
+  second = _train(workdir, data_flags, '--config.train.num_steps=6', '--config.train.eval_at_end=False',
+                  *RESUME_FLAGS)
+  return workdir, first, second, listing, step2
+
+
+def _logged_losses(workdir, last_step=2) -> list[float]:
+  lines = [json.loads(l) for l in (workdir / 'metrics.jsonl').read_text().splitlines()]
+  return [l['train/total'] for l in lines if 'train/total' in l and l['step'] <= last_step]
 
 
 def test_train_resume_refuse_and_evaluate(resumed_run, data_flags, tmp_path):
-  workdir, first, second, listing = resumed_run
+  workdir, first, second, listing, _ = resumed_run
   assert listing == ['2', '3'] and 'Resumed' not in first.stderr
   assert 'a lock of a run that has ended (host elsewhere, pid 999999' in first.stderr
   assert (workdir / ckpt_lib.LOCK_FILE).read_text() == ''             # released at the end
@@ -106,7 +115,7 @@ def test_train_resume_refuse_and_evaluate(resumed_run, data_flags, tmp_path):
                           env=_env(), capture_output=True, text=True, timeout=600)
   assert result.returncode == 0, result.stderr[-4000:]
   assert 'Overall' in result.stdout and 'AP_0.25' in result.stdout
-  out = workdir / 'eval' / '6'           # the folder training's own evaluation of step 6 wrote
+  out = workdir / 'eval' / '6'           # the folder of step 6's evaluations (training's own would write there too)
   results = json.loads((out / 'results.json').read_text())
   for key in ('mAP_0.25', 'mAP_0.50', 'mAR_0.25', 'mAR_0.50', 'table_AP_0.25', 'chair_rec_0.50'):
     assert key in results, key
@@ -135,8 +144,10 @@ def test_sigkill_and_restart_ends_bitwise_equal(resumed_run, tmp_path, data_flag
   was stopped cleanly at step 3 and resumed: bit for bit (same data order, same per-step rng)."""
   reference = _params(resumed_run[0], 6)
   killed = tmp_path / 'killed'
+  # Parameters are compared, so neither process evaluates at the end (`train.eval_at_end`).
+  flags = ('--config.train.num_steps=6', '--config.train.eval_at_end=False', *RESUME_FLAGS)
   cmd = [sys.executable, os.path.join(REPO, 'train.py'), '--config=configs/synthetic.py:tiny',
-         f'--workdir={killed}', *data_flags, '--config.train.num_steps=6', *RESUME_FLAGS]
+         f'--workdir={killed}', *data_flags, *flags]
   proc = subprocess.Popen(cmd, cwd=REPO, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
   deadline = time.time() + 600
   while not (killed / 'checkpoints' / '4' / 'state').is_dir():
@@ -146,7 +157,7 @@ def test_sigkill_and_restart_ends_bitwise_equal(resumed_run, tmp_path, data_flag
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   assert not (killed / 'checkpoints' / '6').exists()
-  resumed = _train(killed, data_flags, '--config.train.num_steps=6', *RESUME_FLAGS)
+  resumed = _train(killed, data_flags, *flags)
   assert 'Resumed from' in resumed.stderr
   final = _params(killed, 6)
   _assert_trees_equal(final['params'], reference['params'])
@@ -159,12 +170,11 @@ def _free_port() -> int:
     return s.getsockname()[1]
 
 
-def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
-  # No evaluation at the end (`train.eval_at_end`): this test compares parameters and losses, and the evaluation
-  # would be compiled in each of the three processes.
-  flags = ('--config.train.num_steps=2', '--config.runtime.checkpoint_every=2', '--config.runtime.log_every=1',
-           '--config.train.eval_at_end=False')
-  _train(tmp_path / 'one', data_flags, *flags, '--config.runtime.cpu_devices=2')
+def test_two_processes_match_one_process_with_two_devices(resumed_run, tmp_path, data_flags):
+  """2 processes x 1 device (gloo) end step 2 where 1 process with 2 devices does: the resumed run's first
+  command (the same flags but its step count, which changes nothing up to step 2: the schedule follows epochs).
+  No evaluation at the end (`train.eval_at_end`): parameters and losses are compared."""
+  flags = ('--config.train.num_steps=2', '--config.train.eval_at_end=False', *RESUME_FLAGS)
   port = _free_port()
   procs = []
   for index in range(2):
@@ -177,7 +187,7 @@ def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
   outputs = [p.communicate(timeout=900) for p in procs]
   for p, (_, err) in zip(procs, outputs):
     assert p.returncode == 0, err[-4000:]
-  one, two = _params(tmp_path / 'one', 2), _params(tmp_path / 'two', 2)
+  one, two = resumed_run[4], _params(tmp_path / 'two', 2)
   # Gloo's all-reduce sums in another order than the in-process one. Adam's first steps move every parameter by
   # ~lr * sign(gradient), so that rounding flips a few near-zero gradients: those entries differ by up to ~lr.
   # Measured: ~0.3% of the entries differ by more than 1e-5; other data or a missing average moves most of them.
@@ -190,12 +200,10 @@ def test_two_processes_match_one_process_with_two_devices(tmp_path, data_flags):
   # (orbax may also leave its commit marker, commit_success.txt, beside them.)
   assert sorted(f for f in os.listdir(data_dir) if f.endswith('.json')) == ['process_0-of-2.json',
                                                                              'process_1-of-2.json']
-  losses = [json.loads(l)['train/total'] for l in (tmp_path / 'two' / 'metrics.jsonl').read_text().splitlines()
-            if 'train/total' in json.loads(l)]
-  ref = [json.loads(l)['train/total'] for l in (tmp_path / 'one' / 'metrics.jsonl').read_text().splitlines()
-         if 'train/total' in json.loads(l)]
-  np.testing.assert_allclose(losses, ref, rtol=1e-4)
-  assert not (tmp_path / 'one' / 'eval').exists() and not (tmp_path / 'two' / 'eval').exists()
+  losses = _logged_losses(tmp_path / 'two')
+  assert len(losses) == len(one['losses']) == 1               # step 2 (logged every second step)
+  np.testing.assert_allclose(losses, one['losses'], rtol=1e-4)
+  assert not (tmp_path / 'two' / 'eval').exists()
   assert not any('val/' in key for line in (tmp_path / 'two' / 'metrics.jsonl').read_text().splitlines()
                  for key in json.loads(line))
 

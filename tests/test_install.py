@@ -64,8 +64,9 @@ def test_console_scripts_train_evaluate_and_export_by_config_name(venv):
   prepared = _run([bin_dir / 'nerfdet-prepare', 'synthetic', '--config=synthetic:tiny', *data], base, env)
   assert 'Prepared:' in prepared.stdout
   workdir = base / 'run'
+  # nerfdet-eval evaluates the run below; its training leaves out its own final evaluation.
   _run([bin_dir / 'nerfdet-train', '--config=synthetic:tiny', f'--workdir={workdir}', '--config.train.num_steps=2',
-        '--config.runtime.checkpoint_every=2', *data], base, env)
+        '--config.runtime.checkpoint_every=2', '--config.train.eval_at_end=False', *data], base, env)
   assert (workdir / 'checkpoints' / '2').is_dir()
   saved = json.loads((workdir / 'config.json').read_text())
   assert saved['model']['n_voxels'] == [16, 16, 8]                   # the tiny variant, found by name

@@ -50,7 +50,7 @@ def test_forward_backward_every_level_every_loss(tiny):
     assert sum(float(jnp.sum(jnp.abs(g))) for g in leaves) > 0, module
   assert set(grads) == {'backbone', 'fpn', 'mapping', 'gmlp', 'neck', 'head'}
 
-  outputs = model.apply(variables, batch, train=False, render=False)
+  outputs = jax.jit(lambda v, b: model.apply(v, b, train=False, render=False))(variables, batch)
   shapes = [c.shape[1:4] for c in outputs['cls']]
   x, y, z = config.model.n_voxels
   assert shapes == [(x, y, z), (x // 2, y // 2, z // 2), (x // 4, y // 4, z // 4)]

@@ -22,12 +22,18 @@ def tiny_config(base, overrides=None):
 
 
 @pytest.fixture(scope='module')
-def setup(tmp_path_factory):
+def base(tmp_path_factory):
+  """A folder with the tiny rooms prepared (rooms/, tfds/), shared by the module's tests."""
+  folder = tmp_path_factory.mktemp('train')
+  builders.ensure_prepared(tiny_config(folder).data, progress=False)
+  return folder
+
+
+@pytest.fixture(scope='module')
+def setup(base):
   # The synthetic configs train the backbone from scratch; these tests run the original's freezing (stage 1 and
   # every BatchNorm frozen, as in configs/scannet.py).
-  base = tmp_path_factory.mktemp('train')
   config = tiny_config(base, {'model.backbone.frozen_stages': 1, 'model.backbone.norm_eval': True})
-  builders.ensure_prepared(config.data, progress=False)
   mesh = sharding.make_mesh()
   assert mesh.size == 2, 'tests/conftest.py gives 2 CPU devices'
   model = train_lib.create_model(config)
@@ -153,9 +159,9 @@ def test_non_finite_step_keeps_the_state(setup):
     np.testing.assert_array_equal(got, want)
 
 
-def test_training_stops_on_a_non_finite_loss(tmp_path):
-  config = tiny_config(tmp_path, {'optim.lr': 1e38, 'train.num_steps': 4, 'runtime.log_every': 1,
-                                   'runtime.checkpoint_every': 1})
+def test_training_stops_on_a_non_finite_loss(base, tmp_path):
+  config = tiny_config(base, {'optim.lr': 1e38, 'train.num_steps': 4, 'runtime.log_every': 1,
+                              'runtime.checkpoint_every': 1})
   with pytest.raises(train_lib.NonFiniteLossError) as error:
     train_lib.train_and_evaluate(config, str(tmp_path / 'run'))
   message = str(error.value)

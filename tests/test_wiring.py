@@ -62,16 +62,16 @@ def test_each_loss_reaches_the_layers_it_must(root):
   batch = _batch(config)
   key = jax.random.key(1, impl=config.rng_impl)
 
-  def term_grads(names):
-    def loss(params):
-      outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
-                               rngs={'nerf': key}, mutable=['batch_stats'])
-      terms = objective.compute_losses(outputs, batch, config)
-      return sum(terms[n] for n in names)
-    return jax.jit(jax.grad(loss))(variables['params'])['gmlp']
+  def loss(params, names):
+    outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                             rngs={'nerf': key}, mutable=['batch_stats'])
+    terms = objective.compute_losses(outputs, batch, config)
+    return sum(terms[n] for n in names)
 
-  photometric = term_grads(('photometric',))
-  detection = term_grads(('cls', 'centerness', 'bbox'))
+  # Both gradients in one program (one compilation).
+  photometric, detection = jax.jit(lambda p: tuple(
+      jax.grad(loss)(p, names)['gmlp'] for names in (('photometric',), ('cls', 'centerness', 'bbox'))))(
+          variables['params'])
   for name in DENSITY_ONLY:
     assert _abs_sum(photometric[name]) > 0, f'the photometric loss does not reach {name}'
     assert _abs_sum(detection[name]) > 0, f'the detection loss does not reach {name} (through the opacity)'
@@ -339,9 +339,10 @@ def test_perfect_oriented_head_outputs_score_map_one_on_every_level(root):
                             class_names=tuple(config.data.class_names))['mAP_0.50'] < 1.0
 
 
-def test_oriented_training_step_and_evaluation_run(root):
-  """head.oriented end to end on the tiny config: the batch carries the yaw, the losses are finite and reach the
-  head's yaw channel, and the evaluation decodes [M, 7] boxes."""
+def test_oriented_training_loss_reaches_the_yaw(root):
+  """head.oriented on the tiny config: the batch carries the yaw, the box loss is finite and reaches the head's yaw
+  channel. (The oriented evaluation: tests/test_train.py trains and evaluates `:tiny,oriented` end to end, and
+  test_perfect_oriented_head_outputs_score_map_one_on_every_level decodes [M, 7] boxes.)"""
   config = _tiny(root, **{'head.oriented': True})
   model = train_lib.create_model(config)
   variables = train_lib.init_variables(config, model)
@@ -359,11 +360,6 @@ def test_oriented_training_step_and_evaluation_run(root):
   assert np.isfinite(float(value)) and float(value) > 0
   yaw_grad = grads['head']['reg_conv']['kernel'][..., 6]
   assert float(jnp.sum(jnp.abs(yaw_grad))) > 0 and bool(jnp.all(jnp.isfinite(yaw_grad)))
-  eval_batch = _batch(config, train=False)
-  outputs = jax.jit(lambda v, b: model.apply(v, b, train=False, render=False))(variables, eval_batch)
-  heads = {k: jax.tree.map(lambda x: x[0], outputs[k]) for k in ('cls', 'ctr', 'reg', 'count')}
-  dets = jax.jit(lambda o, origin: eval_lib.detect_scene(o, origin, config))(heads, eval_batch['origin'][0])
-  assert dets['boxes'].shape == (config.head.max_outputs, 7)
 
 
 def test_two_scenes_on_one_device_are_the_mean_of_each_alone(root):
@@ -437,65 +433,71 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   assert config_utils.load_config('configs/scannet.py').model.opacity_floor == 0.0
 
 
-class _NeckInput(Exception):
-
-  def __init__(self, volume):
-    super().__init__('neck reached')
-    self.volume = volume
-
-
-def _neck_input(model, variables, batch):
-  """The volume the 3D neck is called with (the call stops there, so no neck parameters are needed)."""
+def _with_neck_input(model):
+  """A jitted (variables, batch) -> (evaluation outputs, the volume the 3D neck is called with)."""
   import flax.linen as nn  # pylint: disable=g-import-not-at-top
 
-  def interceptor(next_fun, args, kwargs, context):
-    if context.module.name == 'neck' and context.method_name == '__call__':
-      raise _NeckInput(args[0])
-    return next_fun(*args, **kwargs)
+  def run(variables, batch):
+    captured = {}
 
-  try:
+    def interceptor(next_fun, args, kwargs, context):
+      if context.module.name == 'neck' and context.method_name == '__call__':
+        captured['volume'] = args[0]
+      return next_fun(*args, **kwargs)
+
     with nn.intercept_methods(interceptor):
       outputs = model.apply(variables, batch, train=False)
-  except _NeckInput as reached:
-    return reached.volume
-  raise AssertionError(f'the neck was never called (outputs: {sorted(outputs)})')
+    return outputs, captured['volume']
+
+  return jax.jit(run)
 
 
-@pytest.mark.parametrize('mode,floor', [('gate', 0.0), ('concat', 0.0), ('gate', 0.5), ('gate', 1.0),
-                                        ('concat', 0.25)])
-def test_opacity_mode_builds_the_neck_input(root, mode, floor):
+def _variables_for(config, variables):
+  """`variables` for another neck input width: the leaves whose shape the config changes (the neck's first
+  convolutions) are zeros, every other leaf is the given one."""
+  shapes = train_lib.init_variables(config, abstract=True)
+  return jax.tree.map(lambda shape, value: value if value.shape == shape.shape else jnp.zeros(shape.shape,
+                                                                                            shape.dtype),
+                      shapes, variables)
+
+
+def test_opacity_mode_builds_the_neck_input(root):
   """'gate' (the original): the neck reads g * V; 'concat': [V, g * V, alpha], with the gate g = f + (1 - f) alpha
   (f = model.opacity_floor; the original's f = 0 gives alpha * V, f = 1 the ungated V); V is the lifted volume of
-  the model without opacity (same backbone parameters), and unobserved voxels are zero in every channel."""
-  config = _tiny(root, **{'model.opacity_mode': mode, 'model.opacity_floor': floor})
-  model = train_lib.create_model(config)
-  variables = train_lib.init_variables(config, model)
-  batch = _batch(config, train=False)
-  outputs = jax.jit(lambda v, b: model.apply(v, b, train=False))(variables, batch)
-  alpha, observed = np.asarray(outputs['alpha']), np.asarray(outputs['count']) > 0
-  assert 0.0 < alpha[observed].min() < alpha[observed].max() < 1.0
+  the model without opacity (same backbone parameters), and unobserved voxels are zero in every channel. One set
+  of parameters serves every case (the concat neck's wider first layers are zeros: the neck's input does not
+  depend on them)."""
+  base = _tiny(root)
+  variables = train_lib.init_variables(base, train_lib.create_model(base))
+  batch = _batch(base, train=False)
   plain_config = _tiny(root, **{'model.use_opacity': False})
-  plain = np.asarray(_neck_input(train_lib.create_model(plain_config), variables, batch), np.float64)
-  volume = np.asarray(_neck_input(model, variables, batch), np.float64)
+  _, plain = _with_neck_input(train_lib.create_model(plain_config))(variables, batch)
+  plain = np.asarray(plain, np.float64)
   c = plain.shape[-1]
-  gated = plain * (floor + (1.0 - floor) * alpha[..., None])
-  if mode == 'gate':
-    assert volume.shape == plain.shape
-    np.testing.assert_allclose(volume, gated, rtol=1e-4, atol=1e-4)   # alpha from jit, V eager
-  else:
-    assert volume.shape[-1] == 2 * c + 1
-    np.testing.assert_allclose(volume[..., :c], plain, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(volume[..., c:2 * c], gated, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(volume[..., 2 * c], np.where(observed, alpha, 0.0), rtol=1e-4, atol=1e-5)
-  assert not np.any(volume[~observed]) and np.any(volume[observed])
-  if floor == 1.0:
-    np.testing.assert_allclose(volume, plain, rtol=1e-5, atol=1e-6)
+  for mode, floor in (('gate', 0.0), ('concat', 0.0), ('gate', 0.5), ('gate', 1.0), ('concat', 0.25)):
+    config = _tiny(root, **{'model.opacity_mode': mode, 'model.opacity_floor': floor})
+    outputs, volume = _with_neck_input(train_lib.create_model(config))(_variables_for(config, variables), batch)
+    alpha, observed = np.asarray(outputs['alpha']), np.asarray(outputs['count']) > 0
+    assert 0.0 < alpha[observed].min() < alpha[observed].max() < 1.0
+    volume = np.asarray(volume, np.float64)
+    gated = plain * (floor + (1.0 - floor) * alpha[..., None])
+    if mode == 'gate':
+      assert volume.shape == plain.shape
+      np.testing.assert_allclose(volume, gated, rtol=1e-4, atol=1e-4, err_msg=f'{mode} {floor}')
+    else:
+      assert volume.shape[-1] == 2 * c + 1
+      np.testing.assert_allclose(volume[..., :c], plain, rtol=1e-5, atol=1e-6)
+      np.testing.assert_allclose(volume[..., c:2 * c], gated, rtol=1e-4, atol=1e-4, err_msg=f'{mode} {floor}')
+      np.testing.assert_allclose(volume[..., 2 * c], np.where(observed, alpha, 0.0), rtol=1e-4, atol=1e-5)
+    assert not np.any(volume[~observed]) and np.any(volume[observed])
+    if floor == 1.0:
+      np.testing.assert_allclose(volume, plain, rtol=1e-5, atol=1e-6)
   with pytest.raises(ValueError, match='opacity_mode'):
     bad = _tiny(root, **{'model.opacity_mode': 'sum'})
-    train_lib.init_variables(bad, train_lib.create_model(bad))
+    train_lib.init_variables(bad, train_lib.create_model(bad), abstract=True)
   with pytest.raises(ValueError, match='opacity_floor=1.5'):
     bad = _tiny(root, **{'model.opacity_floor': 1.5})
-    train_lib.init_variables(bad, train_lib.create_model(bad))
+    train_lib.init_variables(bad, train_lib.create_model(bad), abstract=True)
 
 
 def test_a_nerf_branch_cut_off_from_the_detector_leaves_it_bit_identical(root):
