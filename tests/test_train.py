@@ -208,13 +208,15 @@ def test_evaluation_folders_and_the_config_hash(tmp_path):
 
 
 def test_oriented_rooms_train_and_evaluate_end_to_end(tmp_path):
-  """`:tiny,oriented`: the generated yaws reach the batch (the prepared dataset's box_yaws), and a short training
-  with an evaluation at the end writes [K, 7] predictions and an mAP computed with the oriented IoU."""
+  """`:tiny,oriented`: the generated yaws reach the batch (the prepared dataset's box_yaws), a short training
+  trains the head's yaw channel (the box loss reaches it) and, with an evaluation at the end, writes [K, 7]
+  predictions and an mAP computed with the oriented IoU."""
   import json  # pylint: disable=import-outside-toplevel
   from nerfdet_jax.data import synthetic  # pylint: disable=import-outside-toplevel
   config = config_utils.load_config('configs/synthetic.py:tiny,oriented', {
       'data.root': str(tmp_path / 'rooms'), 'data.data_dir': str(tmp_path / 'tfds'), 'train.num_steps': 2,
-      'train.eval_every_epochs': 1, 'train.eval_max_scenes': 2, 'head.score_thr': 0.0})
+      'train.eval_every_epochs': 1, 'train.eval_max_scenes': 2, 'head.score_thr': 0.0,
+      'runtime.checkpoint_every': 1})
   builders.ensure_prepared(config.data, progress=False)
   loader = pipeline.make_loader(config, 'validation', train=False, batch_size=1, process_index=0, process_count=1)
   batch = next(iter(loader))
@@ -226,6 +228,14 @@ def test_oriented_rooms_train_and_evaluate_end_to_end(tmp_path):
   assert np.any(np.abs(got[:, 6]) > 1e-3)
   loader.close()
   train_lib.train_and_evaluate(config, str(tmp_path / 'run'))
+  # Adam's second step moves every entry whose gradient is not zero by ~lr (1e-3); with no gradient only the
+  # decoupled weight decay would move it, by lr * 1e-4 * |w| (< 1e-7 here).
+  from nerfdet_jax import checkpoint as ckpt_lib  # pylint: disable=import-outside-toplevel
+  first, second = (ckpt_lib.restore_variables(str(tmp_path / 'run' / 'checkpoints' / str(s) / 'state'))
+                   for s in (1, 2))
+  kernels = [np.asarray(v['params']['head']['reg_conv']['kernel']) for v in (first, second)]
+  assert kernels[0].shape[-1] == 7
+  assert np.mean(np.abs(kernels[1][..., 6] - kernels[0][..., 6])) > 1e-5
   results = json.load(open(tmp_path / 'run' / 'eval' / '2' / 'results.json'))
   assert 0.0 <= results['mAP_0.25'] <= 1.0
   # With no score threshold, two steps already give boxes: every one with its yaw.

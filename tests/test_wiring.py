@@ -339,29 +339,6 @@ def test_perfect_oriented_head_outputs_score_map_one_on_every_level(root):
                             class_names=tuple(config.data.class_names))['mAP_0.50'] < 1.0
 
 
-def test_oriented_training_loss_reaches_the_yaw(root):
-  """head.oriented on the tiny config: the batch carries the yaw, the box loss is finite and reaches the head's yaw
-  channel. (The oriented evaluation: tests/test_train.py trains and evaluates `:tiny,oriented` end to end, and
-  test_perfect_oriented_head_outputs_score_map_one_on_every_level decodes [M, 7] boxes.)"""
-  config = _tiny(root, **{'head.oriented': True})
-  model = train_lib.create_model(config)
-  variables = train_lib.init_variables(config, model)
-  batch = _batch(config)
-  assert batch['boxes'].shape[-1] == 7
-  assert variables['params']['head']['reg_conv']['kernel'].shape[-1] == 7
-  key = jax.random.key(1, impl=config.rng_impl)
-
-  def detection(params):
-    outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
-                             rngs={'nerf': key}, mutable=['batch_stats'])
-    return objective.compute_losses(outputs, batch, config)['bbox']
-
-  value, grads = jax.jit(jax.value_and_grad(detection))(variables['params'])
-  assert np.isfinite(float(value)) and float(value) > 0
-  yaw_grad = grads['head']['reg_conv']['kernel'][..., 6]
-  assert float(jnp.sum(jnp.abs(yaw_grad))) > 0 and bool(jnp.all(jnp.isfinite(yaw_grad)))
-
-
 def test_two_scenes_on_one_device_are_the_mean_of_each_alone(root):
   config = _tiny(root, 'depth')
   model = train_lib.create_model(config)
