@@ -9,7 +9,7 @@ Conventions are those of `geometry.py`: world metres, `world2cam` [V, 4, 4] (Ope
 the resolution of the map they project into, pixel centres at integer (u, v) = (column, row).
 """
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -267,6 +267,22 @@ def variance_contrast(variance: Array, radius: int, floor: float = CONTRAST_FLOO
   return (lowest + floor) / (variance + floor)
 
 
+def statistics_width(feature_channels: int, contrast_radius: int = 0) -> int:
+  """Channels per point of `view_statistics` (mean and exp(-k var) of RGB and the features) and, with
+  contrast_radius > 0, the contrast `with_variance_contrast` appends."""
+  return 2 * (3 + feature_channels) + (1 if contrast_radius > 0 else 0)
+
+
+def with_variance_contrast(stats: Array, n_views: Array, radius: int, shape: Sequence[int],
+                           variance_scale: VarianceScale = 1.0) -> Array:
+  """`stats` [N, F] of N points that form an array of `shape` (a ray's samples [S], the voxel grid [X, Y, Z]) with
+  their `variance_contrast` over +-radius positions appended: [N, F + 1]; radius 0 returns stats unchanged."""
+  if radius <= 0:
+    return stats
+  variance = jnp.reshape(rgb_variance(stats, n_views, variance_scale), tuple(shape))
+  return jnp.concatenate([stats, jnp.reshape(variance_contrast(variance, radius), (-1, 1))], axis=-1)
+
+
 def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, images: Array, features: Array,
                   world2cam: Array, intrinsics: Array, feature_stride: float, *,
                   variance_scale: VarianceScale = 1.0, spacing: float | None = None,
@@ -296,12 +312,9 @@ def voxel_opacity(density_fn: Callable[[Array, Array], Array], points: Array, im
   flat_points = jnp.reshape(points, (-1, 3))
   stats, n_views = view_statistics(flat_points, images, features, world2cam, intrinsics, feature_stride,
                                    variance_scale=variance_scale, remat=remat)
-  if contrast_radius > 0:
-    if len(lead_shape) != 3:
-      raise ValueError(f'contrast_radius needs the voxel grid as points [X, Y, Z, 3], got shape {points.shape}.')
-    variance = jnp.reshape(rgb_variance(stats, n_views, variance_scale), lead_shape)
-    contrast = variance_contrast(variance, contrast_radius)
-    stats = jnp.concatenate([stats, jnp.reshape(contrast, (-1, 1))], axis=-1)
+  if contrast_radius > 0 and len(lead_shape) != 3:
+    raise ValueError(f'contrast_radius needs the voxel grid as points [X, Y, Z, 3], got shape {points.shape}.')
+  stats = with_variance_contrast(stats, n_views, contrast_radius, lead_shape, variance_scale)
   sigma = jnp.reshape(density_fn(flat_points, stats), (-1,)).astype(jnp.float32)
   if spacing is not None:
     sigma = sigma * spacing

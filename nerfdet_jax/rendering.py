@@ -306,9 +306,7 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
                      '(original_hw).')
 
   def composite(ts, points, stats, n_views):
-    if contrast_radius > 0:
-      contrast = lifting.variance_contrast(lifting.rgb_variance(stats, n_views, variance_scale), contrast_radius)
-      stats = jnp.concatenate([stats, contrast[:, None]], axis=-1)
+    stats = lifting.with_variance_contrast(stats, n_views, contrast_radius, ts.shape, variance_scale)
     sigma, rgb = field_fn(points, stats, direction)
     out = volume_render(sigma, rgb, ts, sample_spacing(ts, direction) if spacing else None, depth_bounds)
     steps = jnp.diff(ts.astype(jnp.float32))

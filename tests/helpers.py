@@ -41,3 +41,30 @@ def write_run(workdir, config, variables, step=0):
   checkpointer.save(str(workdir / 'checkpoints' / str(step) / 'state'), dict(variables, step=step))
   checkpointer.wait_until_finished()
   checkpointer.close()
+
+
+def apply_with_neck_input(model, variables, batch, **kwargs):
+  """model.apply(variables, batch, **kwargs) and the volume the 3D neck is called with: (outputs, volume). Pure,
+  so it runs op by op or under jax.jit alike."""
+  import flax.linen as nn  # pylint: disable=import-outside-toplevel
+  captured = {}
+
+  def interceptor(next_fun, args, call_kwargs, context):
+    if context.module.name == 'neck' and context.method_name == '__call__':
+      captured['volume'] = args[0]
+    return next_fun(*args, **call_kwargs)
+
+  with nn.intercept_methods(interceptor):
+    outputs = model.apply(variables, batch, **kwargs)
+  return outputs, captured['volume']
+
+
+def window_min(values, radius):
+  """Minimum over the +-radius box around each position of an array of any rank, clipped at the borders (a plain
+  loop: the reference for `lifting.variance_contrast`)."""
+  values = np.asarray(values)
+  out = np.empty_like(values)
+  for index in np.ndindex(values.shape):
+    box = tuple(slice(max(0, i - radius), i + radius + 1) for i in index)
+    out[index] = values[box].min()
+  return out

@@ -29,6 +29,7 @@ from nerfdet_jax.models import gmlp as gmlp_lib
 from nerfdet_jax.models import head as head_lib
 from nerfdet_jax.models import neck3d
 from nerfdet_jax.models import resnet
+from tests import helpers
 from tests.conftest import TESTS_DIR
 
 FIXTURE = TESTS_DIR / 'data' / 'original_parity'
@@ -309,19 +310,10 @@ def model_outputs(config, variables, batch) -> dict:
   Run op by op, not under jax.jit: XLA's fused projection arithmetic rounds differently from the original's, which
   moves one of the 9468 seen voxels across a nearest-pixel boundary (alpha 0.073 against 0.068 measured); eagerly
   every voxel matches."""
-  import flax.linen as nn  # pylint: disable=import-outside-toplevel
   from nerfdet_jax import train_lib  # pylint: disable=import-outside-toplevel
-  captured = {}
-
-  def grab_neck_input(next_fun, args, kwargs, context):
-    if context.module.name == 'neck' and context.method_name == '__call__':
-      captured['volume'] = args[0]
-    return next_fun(*args, **kwargs)
-
-  with nn.intercept_methods(grab_neck_input):
-    outputs = train_lib.create_model(config).apply(variables, batch, train=False, return_fields=True)
-  outputs['volume'] = captured['volume']
-  return outputs
+  outputs, volume = helpers.apply_with_neck_input(train_lib.create_model(config), variables, batch, train=False,
+                                                  return_fields=True)
+  return dict(outputs, volume=volume)
 
 
 @pytest.fixture(scope='module')

@@ -10,6 +10,7 @@ from nerfdet_jax import geometry
 from nerfdet_jax import lifting
 from nerfdet_jax.models.gmlp import GeometryMLP
 from tests.helpers import look_at as _look_at
+from tests.helpers import window_min
 
 
 def _scene(n_views, height, width, channels, n_points, seed=0, stride=1):
@@ -386,15 +387,6 @@ def test_variance_scale_and_voxel_spacing_by_hand():
 # ---------------------------------------------------------------------------------------------- variance contrast
 
 
-def _window_min_np(values, radius):
-  """Minimum over the +-radius box around each position, clipped at the borders (a plain loop)."""
-  out = np.empty_like(values)
-  for index in np.ndindex(values.shape):
-    box = tuple(slice(max(0, i - radius), i + radius + 1) for i in index)
-    out[index] = values[box].min()
-  return out
-
-
 def test_variance_contrast_by_hand_and_against_a_loop():
   floor = lifting.CONTRAST_FLOOR
   variance = np.array([0.5, 0.01, 0.2, 0.2, 0.0], np.float32)
@@ -408,7 +400,7 @@ def test_variance_contrast_by_hand_and_against_a_loop():
   grid = rng.exponential(0.01, (4, 5, 3)).astype(np.float32)
   for radius in (1, 2):
     got = np.asarray(lifting.variance_contrast(jnp.asarray(grid), radius))
-    want = (_window_min_np(grid, radius) + floor) / (grid + floor)
+    want = (window_min(grid, radius) + floor) / (grid + floor)
     np.testing.assert_allclose(got, want, rtol=1e-6)
     assert np.all((got > 0) & (got <= 1)) and got.reshape(-1)[np.argmin(grid)] == 1.0
   # Computed from the images alone: no gradient through it.
@@ -460,7 +452,7 @@ def test_voxel_opacity_with_the_variance_contrast():
                                    contrast_radius=1)
   variance = np.array([1.0 if w is None else w for w in _rgb_variance_naive(points, images, world2cam,
                                                                             intrinsics)]).reshape(2, 3, 4)
-  contrast = (_window_min_np(variance, 1) + lifting.CONTRAST_FLOOR) / (variance + lifting.CONTRAST_FLOOR)
+  contrast = (window_min(variance, 1) + lifting.CONTRAST_FLOOR) / (variance + lifting.CONTRAST_FLOOR)
   np.testing.assert_allclose(alpha, 1 - np.exp(-5.0 * contrast), rtol=2e-3, atol=1e-6)
   # The other channels are the statistics as before.
   widths = []

@@ -10,6 +10,7 @@ from nerfdet_jax import lifting
 from nerfdet_jax import rendering
 from nerfdet_jax.models.gmlp import GeometryMLP
 from tests.helpers import look_at
+from tests.helpers import window_min
 
 
 def _look_at32(eye, target):
@@ -491,10 +492,6 @@ def test_render_ray_coarse_to_fine_finds_a_thin_wall():
   assert float(fine['opacity']) > 0.99
 
 
-def _window_min_1d(values, radius):
-  return np.array([values[max(0, i - radius):i + radius + 1].min() for i in range(len(values))])
-
-
 def test_render_ray_variance_contrast_along_the_ray():
   """With contrast_radius the field reads one more statistic per sample: the colour variance's contrast over
   +-radius samples of its ray (computed here from the statistics by a loop); with fine samples, over all samples in
@@ -516,7 +513,7 @@ def test_render_ray_variance_contrast_along_the_ray():
   variance = np.asarray(lifting.rgb_variance(stats, n_views), np.float64)
   seen = np.asarray(n_views) > 0              # the last samples leave the sources' views: variance 1 there
   assert np.ptp(variance[seen]) > 1e-3 and 0 < np.sum(~seen) < len(t) and np.all(variance[~seen] == 1.0)
-  contrast = (_window_min_1d(variance, 2) + lifting.CONTRAST_FLOOR) / (variance + lifting.CONTRAST_FLOOR)
+  contrast = (window_min(variance, 2) + lifting.CONTRAST_FLOOR) / (variance + lifting.CONTRAST_FLOOR)
   assert 0.0 < contrast.min() < 0.5 and contrast.max() == 1.0
   rgb, depth, weights = _render_np(3.0 * contrast, np.asarray(stats[:, :3], np.float64), t)
   np.testing.assert_allclose(out['rgb'], rgb, rtol=1e-4, atol=1e-6)

@@ -22,6 +22,7 @@ from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
 from nerfdet_jax.data import pipeline
 from nerfdet_jax.models import gmlp as gmlp_lib
+from tests import helpers
 
 DENSITY_ONLY = ('sigma_head',)                      # reached only through the density
 COLOUR_LAYERS = ('bottleneck', 'color_hidden', 'color_out')
@@ -412,21 +413,7 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
 
 def _with_neck_input(model):
   """A jitted (variables, batch) -> (evaluation outputs, the volume the 3D neck is called with)."""
-  import flax.linen as nn  # pylint: disable=g-import-not-at-top
-
-  def run(variables, batch):
-    captured = {}
-
-    def interceptor(next_fun, args, kwargs, context):
-      if context.module.name == 'neck' and context.method_name == '__call__':
-        captured['volume'] = args[0]
-      return next_fun(*args, **kwargs)
-
-    with nn.intercept_methods(interceptor):
-      outputs = model.apply(variables, batch, train=False)
-    return outputs, captured['volume']
-
-  return jax.jit(run)
+  return jax.jit(lambda v, b: helpers.apply_with_neck_input(model, v, b, train=False))
 
 
 def _variables_for(config, variables):

@@ -24,6 +24,7 @@ import numpy as np
 import optax
 
 from nerfdet_jax import cli
+from nerfdet_jax import lifting
 from nerfdet_jax import losses
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
@@ -51,7 +52,9 @@ def main(argv):
     config.runtime.worker_count = 0
   n, stride = config.nerf, int(config.model.feature_stride)
   mlp = gmlp_lib.from_config(n)
-  params = gmlp_lib.init_params(mlp, jax.random.key(_SEED.value), 12 + (1 if n.contrast_radius > 0 else 0), True)
+  # The probe's 'features' are the pooled RGB (3 channels).
+  params = gmlp_lib.init_params(mlp, jax.random.key(_SEED.value), lifting.statistics_width(3, n.contrast_radius),
+                                True)
   tx = optax.adam(config.optim.lr)
   opt_state = tx.init(params)
   field = lambda p: functools.partial(gmlp_lib.field_fn, mlp, p)

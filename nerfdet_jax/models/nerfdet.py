@@ -110,7 +110,7 @@ def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
 def stats_dim(config: ml_collections.ConfigDict) -> int:
   """Width of the per-point view statistics: [rgb mean, feature mean, rgb exp(-var), feature exp(-var)] and, with
   `nerf.contrast_radius` > 0, the variance contrast."""
-  return 2 * (3 + config.nerf.feature_channels) + (1 if config.nerf.contrast_radius > 0 else 0)
+  return lifting.statistics_width(config.nerf.feature_channels, config.nerf.contrast_radius)
 
 
 class NeRFDet(nn.Module):
