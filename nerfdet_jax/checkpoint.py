@@ -196,7 +196,9 @@ def read_config_dict(workdir: str) -> dict | None:
 
 def migrate_config_dict(saved: dict, source: str = 'the saved config') -> dict:
   """A config dict saved by an older version in today's layout: the runtime fields moved from `train` / `data` to
-  `runtime`; `head.n_classes` dropped (the class count is len(data.class_names)) after checking it agrees."""
+  `runtime`; `head.n_classes` dropped (the class count is len(data.class_names)) after checking it agrees; the
+  eval / model / nerf / runtime fields added since filled with their `base_config` values (`with_defaults`), so
+  that a config given for such a run compares with what the run computed, not with '<missing>'."""
   saved = json.loads(json.dumps(saved))        # a deep copy
   for old, new in _MOVED_FIELDS.items():
     section, name = old.split('.')
@@ -209,6 +211,10 @@ def migrate_config_dict(saved: dict, source: str = 'the saved config') -> dict:
       raise IncompatibleCheckpointError(
           f'{source}: head.n_classes is {n_classes} but data.class_names has {len(names)} names; the file is '
           'inconsistent (edited by hand?): make the two agree.')
+  defaults = config_dict(config_defaults.base_config())
+  for section in _BACKFILLED_SECTIONS:
+    for key, value in defaults[section].items():
+      saved.setdefault(section, {}).setdefault(key, value)
   return saved
 
 

@@ -10,6 +10,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import textwrap
 
 import cv2
@@ -178,6 +179,15 @@ def _with_boxless_scene(dirs, tmp_path):
   config = _config(root, tmp_path / 'tfds')
   config.data.name = 'scannet_multiview'
   return config
+
+
+def test_preparing_leaves_nothing_in_the_temporary_directory(dirs, tmp_path, monkeypatch):
+  # TFDS's builder of a dataset not prepared yet makes (and leaves) an empty folder for its public bucket's files.
+  system_tmp = tmp_path / 'system_tmp'
+  system_tmp.mkdir()
+  monkeypatch.setattr(tempfile, 'tempdir', str(system_tmp))
+  assert builders.is_prepared(builders.prepare_scannet(str(dirs[0]), str(tmp_path / 'tfds')))
+  assert sorted(os.listdir(system_tmp)) == []
 
 
 def test_boxless_scenes_and_process_sharding(dirs, tmp_path):

@@ -238,6 +238,24 @@ def test_old_run_config_layout_is_migrated(tmp_path):
     ckpt_lib.read_config_dict(str(tmp_path))
 
 
+def test_a_config_given_for_a_run_saved_before_a_field_existed(tmp_path):
+  """The saved fields that did not exist yet read as their base_config values: a config that keeps them there
+  matches the run's model, one that sets another value is refused, naming the field."""
+  import json  # pylint: disable=import-outside-toplevel
+  config = config_utils.load_config('configs/synthetic.py:tiny')
+  old = ckpt_lib.config_dict(config)
+  del old['nerf']['contrast_radius'], old['nerf']['color_mode']
+  (tmp_path / 'config.json').write_text(json.dumps(old))
+  saved = ckpt_lib.read_config_dict(str(tmp_path))
+  assert (saved['nerf']['contrast_radius'], saved['nerf']['color_mode']) == (0, 'mlp')   # the original's
+  with pytest.raises(ckpt_lib.IncompatibleCheckpointError) as refused:
+    ckpt_lib.check_same_model(saved, config, str(tmp_path))
+  assert "nerf.color_mode: checkpoint has 'mlp', this run has 'residual'" in str(refused.value)
+  assert 'contrast_radius' not in str(refused.value)
+  ckpt_lib.check_same_model(saved, config_utils.load_config('configs/synthetic.py:tiny', {'nerf.color_mode': 'mlp'}),
+                            str(tmp_path))
+
+
 def test_resume_check_ignores_the_runtime_section(tmp_path):
   config = config_utils.load_config('configs/synthetic.py:tiny')
   ckpt_lib.write_config(str(tmp_path), config)

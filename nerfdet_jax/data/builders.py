@@ -58,6 +58,18 @@ def scene_features() -> tfds.features.FeaturesDict:
   })
 
 
+class _LocalInfo(tfds.core.DatasetInfo):
+  """A DatasetInfo that never looks for a published copy of itself.
+
+  TFDS's builder, when the dataset is not prepared yet, calls `initialize_from_bucket`, which makes a temporary
+  folder for files from its public bucket before it finds that there are none, and never removes it: one empty
+  folder left in the system's temporary directory per builder made. These datasets are never published there.
+  """
+
+  def initialize_from_bucket(self) -> None:
+    return None
+
+
 class ScannetMultiview(tfds.core.GeneratorBasedBuilder):
   """ScanNet v2 posed images (the ImVoxelNet / mmdetection3d export), read from `manual_dir`."""
 
@@ -75,7 +87,7 @@ class ScannetMultiview(tfds.core.GeneratorBasedBuilder):
     return epath.Path(__file__)
 
   def _info(self) -> tfds.core.DatasetInfo:
-    return tfds.core.DatasetInfo(
+    return _LocalInfo(
         builder=self, description=self.__doc__, features=scene_features(), disable_shuffling=True,
         metadata=tfds.core.MetadataDict(), homepage=self.HOMEPAGE)
 
