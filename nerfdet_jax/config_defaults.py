@@ -131,6 +131,8 @@ def base_config() -> ml_collections.ConfigDict:
   n.min_observed_samples = 9            # a ray enters the loss if >= this many samples are observed (> 8)
   n.depth_supervision = False
   n.photometric_weight = 1.0
+  n.photometric_loss = 'l2'             # the per-ray colour error, summed over R, G, B: 'l2' (squared, the
+                                        # original's) or 'l1' (absolute; `losses.photometric_loss`)
   n.depth_weight = 1.0                  # of the depth L1 (metres) beside the summed squared colour error (original: 1)
   n.distortion_weight = 0.0             # mip-NeRF 360's distortion loss on the ray weights, per metre
                                         # (`rendering.distortion`; the original has none: 0)
@@ -264,7 +266,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
     n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
     n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
-    n.contrast_radius = 0
+    n.contrast_radius, n.photometric_loss = 0, 'l2'
     c.model.opacity_floor = 0.0
   elif variant == 'original':
     # The original's computation throughout (the released checkpoints' model), its NeRF branch included.

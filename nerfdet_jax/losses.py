@@ -131,20 +131,33 @@ def detection_losses(cls_logits: Array, ctr_logits: Array, distances: Array, poi
   return {'cls': cls, 'centerness': ctr, 'bbox': bbox, 'n_pos': n_pos}
 
 
-def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array) -> Array:
-  """Masked photometric L2 of the NeRF branch: sum_r m_r ||pred_r - gt_r||^2 / (sum_r m_r + 1e-6).
+PHOTOMETRIC_KINDS = ('l2', 'l1')
+
+
+def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array, kind: str = 'l2') -> Array:
+  """Masked photometric loss of the NeRF branch: sum_r m_r e_r / (sum_r m_r + 1e-6), with the per-ray error e_r
+  summed over the 3 channels: ||pred_r - gt_r||^2 ('l2', the original's) or |pred_r - gt_r|_1 ('l1').
+
+  The L2's minimiser under an uncertain colour is its mean (a ray whose geometry is unsure is rewarded for
+  blending the candidates' colours), the L1's is its median (one of them).
 
   Args:
     pred_rgb: [R, 3] rendered colours in [0, 1].
     target_rgb: [R, 3] target colours in [0, 1].
     mask: [R] bool / float ray mask.
+    kind: 'l2' or 'l1'.
 
   Returns:
-    scalar float32; the squared error is summed over the 3 channels (the original's per-ray L2); 0 when every
-    ray is masked.
+    scalar float32; 0 when every ray is masked.
   """
-  squared = jnp.sum(jnp.square(pred_rgb.astype(jnp.float32) - target_rgb.astype(jnp.float32)), axis=-1)
-  return masked_mean(squared, mask)
+  error = pred_rgb.astype(jnp.float32) - target_rgb.astype(jnp.float32)
+  if kind == 'l2':
+    per_ray = jnp.sum(jnp.square(error), axis=-1)
+  elif kind == 'l1':
+    per_ray = jnp.sum(jnp.abs(error), axis=-1)
+  else:
+    raise ValueError(f'Unknown photometric loss {kind!r}; known: {", ".join(PHOTOMETRIC_KINDS)}.')
+  return masked_mean(per_ray, mask)
 
 
 def masked_mean(values: Array, mask: Array) -> Array:

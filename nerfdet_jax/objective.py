@@ -5,12 +5,14 @@ NeRF branch computed in the step (not in the total): the PSNR of the training ra
 where the targets have depth, and the opacity of the observed voxels.
 """
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import ml_collections
 
+from nerfdet_jax import errors
 from nerfdet_jax import losses
 from nerfdet_jax import targets
 
@@ -70,12 +72,16 @@ def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict
   if 'nerf' in outputs:
     n = config.nerf
     rays = outputs['nerf']
-    photometric = jax.vmap(losses.photometric_loss)(rays['rgb'], rays['target_rgb'], rays['valid'])
+    if n.photometric_loss not in losses.PHOTOMETRIC_KINDS:
+      raise errors.ConfigError(f'config.nerf.photometric_loss must be one of {losses.PHOTOMETRIC_KINDS}, got '
+                               f'{n.photometric_loss!r}.')
+    photometric_loss = functools.partial(losses.photometric_loss, kind=n.photometric_loss)
+    photometric = jax.vmap(photometric_loss)(rays['rgb'], rays['target_rgb'], rays['valid'])
     terms['photometric'] = jnp.mean(photometric)
     terms['ray_valid'] = jnp.mean(rays['valid'].astype(jnp.float32))
     total = total + n.photometric_weight * terms['photometric']
     if 'coarse_rgb' in rays:
-      coarse = jax.vmap(losses.photometric_loss)(rays['coarse_rgb'], rays['target_rgb'], rays['valid'])
+      coarse = jax.vmap(photometric_loss)(rays['coarse_rgb'], rays['target_rgb'], rays['valid'])
       terms['photometric_coarse'] = jnp.mean(coarse)
       total = total + n.photometric_weight * n.coarse_weight * terms['photometric_coarse']
     if n.depth_supervision:

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from jax.sharding import PartitionSpec as P
 from jax.test_util import check_grads
 
@@ -212,3 +213,37 @@ def test_photometric_and_depth_losses():
   grad = jax.grad(losses.photometric_loss)(pred, np.nan_to_num(target), mask)
   np.testing.assert_allclose(grad[:2], 2 * (pred[:2] - target[:2]) / 2, rtol=1e-5)
   np.testing.assert_array_equal(grad[2], 0)
+  # The L1 kind: |errors| summed over the channels, gradient sign(pred - gt) m / sum m; the masked ray's NaN target
+  # reaches neither.
+  target = target + np.array([0.05, 0.0, 0.0], np.float32)          # no error exactly 0 (|x|' is 1 there)
+  l1 = losses.photometric_loss(pred, target, mask, kind='l1')
+  np.testing.assert_allclose(l1, (0.05 + 0.2 + 0.3 + 0.45 + 2 * 0.5) / (2 + 1e-6), rtol=1e-5)
+  grad = jax.grad(losses.photometric_loss)(pred, target, mask, 'l1')
+  np.testing.assert_allclose(grad[:2], [[-0.5, -0.5, 0.5], [0.5, 0.5, 0.5]], rtol=1e-5)
+  np.testing.assert_array_equal(grad[2], 0)
+  with pytest.raises(ValueError, match="Unknown photometric loss 'l3'"):
+    losses.photometric_loss(pred, target, mask, kind='l3')
+
+
+def test_training_objective_takes_the_configured_photometric_loss():
+  """compute_losses with config.nerf.photometric_loss: each scene's masked loss of that kind, averaged over the
+  scenes, is the photometric term and (no detector, no other weighted term) the total; an unknown kind is refused."""
+  from nerfdet_jax import config_utils  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax import errors  # pylint: disable=import-outside-toplevel
+  from nerfdet_jax import objective  # pylint: disable=import-outside-toplevel
+  rng = np.random.default_rng(0)
+  rays = {'rgb': rng.uniform(size=(2, 5, 3)), 'target_rgb': rng.uniform(size=(2, 5, 3)),
+          'valid': np.array([[1, 1, 0, 1, 1], [0, 1, 1, 1, 0]], bool), 'depth': rng.uniform(1, 3, size=(2, 5)),
+          'target_depth': rng.uniform(1, 3, size=(2, 5)), 'distortion': rng.uniform(size=(2, 5))}
+  rays = {k: np.asarray(v, np.float32) if v.dtype != bool else v for k, v in rays.items()}
+  errors_by_kind = {'l2': np.square, 'l1': np.abs}
+  for kind, error in errors_by_kind.items():
+    config = config_utils.load_config('configs/synthetic.py:tiny', {'nerf.photometric_loss': kind,
+                                                                    'model.use_opacity': False})
+    terms = objective.compute_losses({'nerf': rays}, {}, config)
+    per_scene = [error(rays['rgb'][s] - rays['target_rgb'][s]).sum(-1)[rays['valid'][s]].mean() for s in range(2)]
+    np.testing.assert_allclose(terms['photometric'], np.mean(per_scene), rtol=1e-5, err_msg=kind)
+    np.testing.assert_allclose(terms['total'], np.mean(per_scene), rtol=1e-5, err_msg=kind)
+  config = config_utils.load_config('configs/synthetic.py:tiny', {'nerf.photometric_loss': 'huber'})
+  with pytest.raises(errors.ConfigError, match="config.nerf.photometric_loss must be one of .* got 'huber'"):
+    objective.compute_losses({'nerf': rays}, {}, config)

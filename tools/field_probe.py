@@ -6,10 +6,11 @@
 No backbone: the "features" are the source images average-pooled to the feature stride (3 channels), so the
 G-MLP sees [mean RGB, mean pooled RGB, exp(-k var) of both] and the PE of the point. The field (GeometryMLP with
 config.nerf's width, encodings, density activation / bias and colour mode) is trained with Adam (config.optim.lr)
-on the photometric loss of config.nerf.n_rays rays per training scene drawn as the training pipeline draws them, and
-every 100 steps renders the held-out view of the first --scenes evaluation scenes (all their sources) and prints
-one JSON line: training loss, PSNR, depth RMSE and delta < 1.25. It separates what the field's parametrisation can
-learn from the whole model's dynamics (backbone, detector): the README's "What the NeRF branch learns" quotes it.
+on the photometric loss (config.nerf.photometric_loss) of config.nerf.n_rays rays per training scene drawn as the
+training pipeline draws them, and every 100 steps renders the held-out view of the first --scenes evaluation scenes
+(all their sources) and prints one JSON line: training loss, PSNR, SSIM, depth RMSE and delta < 1.25. It separates
+what the field's parametrisation can learn from the whole model's dynamics (backbone, detector): the README's "What
+the NeRF branch learns" quotes it.
 """
 
 import functools
@@ -75,7 +76,7 @@ def main(argv):
                                   n.min_views, n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
                                   spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays),
                                   contrast_radius=n.contrast_radius)
-      return sum(losses.photometric_loss(out[key], rays['rgb'], out['valid'])
+      return sum(losses.photometric_loss(out[key], rays['rgb'], out['valid'], n.photometric_loss)
                  for key in ('rgb', 'coarse_rgb') if key in out)
 
     loss, grads = jax.value_and_grad(loss_fn)(params)
@@ -99,7 +100,8 @@ def main(argv):
       crop = (slice(n.margin, -n.margin or None),) * 2
       gt = np.asarray(batch['target_images'][0])[crop] / 255.0
       depth = metrics.depth_metrics(np.asarray(out['depth']), np.asarray(batch['target_depth'][0])[crop])
-      values.append((metrics.psnr(np.clip(out['rgb'], 0, 1), gt), depth['rmse'], depth['delta_1_25']))
+      rgb = np.clip(out['rgb'], 0, 1)
+      values.append((metrics.psnr(rgb, gt), metrics.ssim(rgb, gt), depth['rmse'], depth['delta_1_25']))
     return [round(float(v), 3) for v in np.nanmean(values, axis=0)]
 
   loader = pipeline.make_loader(config, config.data.train_split, train=True, batch_size=1, process_index=0,
@@ -117,9 +119,9 @@ def main(argv):
     params, opt_state, loss = step(params, opt_state, batch, jax.random.key(_SEED.value * 100003 + index))
     history.append(float(loss))
     if (index + 1) % 100 == 0 or index + 1 == _STEPS.value:
-      psnr, rmse, delta = evaluate(params, scenes)
+      psnr, ssim, rmse, delta = evaluate(params, scenes)
       print(json.dumps({'step': index + 1, 'loss': round(float(np.mean(history[-50:])), 5), 'psnr': psnr,
-                        'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}),
+                        'ssim': ssim, 'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}),
             flush=True)
 
 
