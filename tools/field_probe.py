@@ -15,6 +15,7 @@ the NeRF branch learns" quotes it.
 
 import functools
 import json
+import os
 import time
 
 from absl import app
@@ -38,12 +39,22 @@ _CONFIG = cli.define_config_file(
 _STEPS = flags.DEFINE_integer('steps', 600, 'training steps (one scene each)')
 _SCENES = flags.DEFINE_integer('scenes', 4, 'evaluation scenes rendered every 100 steps')
 _SEED = flags.DEFINE_integer('seed', 0, 'initialisation and ray seed')
+_WORKDIR = flags.DEFINE_string('workdir', None, 'Also append each line to <workdir>/metrics.jsonl, its keys as '
+                               'probe/<key> (curves: tools/plot_runs.py --panels=probe/psnr,...).')
 
 
 def pooled(images01: jax.Array, stride: int) -> jax.Array:
   """[V, H, W, 3] -> [V, H / s, W / s, 3] average pool (the probe's stand-in for the feature maps)."""
   views, height, width, _ = images01.shape
   return images01.reshape(views, height // stride, stride, width // stride, stride, 3).mean((2, 4))
+
+
+def write_record(workdir: str, line: dict) -> None:
+  """Appends one probe line to <workdir>/metrics.jsonl as a training run's record: 'step', then probe/<key>."""
+  os.makedirs(workdir, exist_ok=True)
+  record = {'step': line['step'], **{f'probe/{k}': v for k, v in line.items() if k != 'step'}}
+  with open(os.path.join(workdir, 'metrics.jsonl'), 'a') as f:
+    f.write(json.dumps(record) + '\n')
 
 
 def main(argv):
@@ -120,9 +131,11 @@ def main(argv):
     history.append(float(loss))
     if (index + 1) % 100 == 0 or index + 1 == _STEPS.value:
       psnr, ssim, rmse, delta = evaluate(params, scenes)
-      print(json.dumps({'step': index + 1, 'loss': round(float(np.mean(history[-50:])), 5), 'psnr': psnr,
-                        'ssim': ssim, 'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}),
-            flush=True)
+      line = {'step': index + 1, 'loss': round(float(np.mean(history[-50:])), 5), 'psnr': psnr, 'ssim': ssim,
+              'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}
+      print(json.dumps(line), flush=True)
+      if _WORKDIR.value:
+        write_record(_WORKDIR.value, line)
 
 
 if __name__ == '__main__':

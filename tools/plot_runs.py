@@ -28,7 +28,10 @@ TITLES = {'train/nerf_psnr': 'NeRF PSNR on the training rays (dB)',
           'val/nvs_depth_rmse': 'novel views, validation rooms: depth RMSE (m)',
           'train/alpha_q50': 'median opacity of the observed voxels (training)',
           'train/photometric': 'photometric loss (training)',
-          'val/mAP_0.25': 'validation mAP@0.25', 'val/mAP_0.50': 'validation mAP@0.50'}
+          'val/mAP_0.25': 'validation mAP@0.25', 'val/mAP_0.50': 'validation mAP@0.50',
+          'val/nvs_ssim': 'novel views, validation rooms: SSIM',
+          'probe/psnr': 'field probe, validation rooms: PSNR (dB)', 'probe/ssim': 'field probe: SSIM',
+          'probe/depth_rmse': 'field probe: depth RMSE (m)', 'probe/delta_1_25': 'field probe: delta < 1.25'}
 
 
 def read_series(run_dir: str, key: str) -> tuple[list[int], list[float]]:
