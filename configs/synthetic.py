@@ -62,11 +62,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # The NeRF branch that learns the rooms (`:nerf_learns`, whose comments say what each switch does and the README
   # "What the NeRF branch learns" what each was measured to do; `:nerf_original` restores the original's): a
   # density that starts transparent and is integrated over the sample spacing, the colour as a learnt correction
-  # on top of the sources' mean colour, the detection loss kept off the G-MLP, the gate floored at 0.5 (the
-  # original's alpha V hides the object interiors the NeRF branch never sees and costs 4-7 points of mAP@0.25
-  # here), and depth supervision (`:depth`) at a tenth of the original's weight (at 1 the L1 in metres drowns the
-  # summed squared colour error: 23.5 dB on the held-out views at seed 0 against 25.3 dB at 0.1, the held-out
-  # depth 0.37 against 0.41 m; docs/nerf_branch.md).
+  # on top of the sources' mean colour, trained with the absolute colour error (the squared error's blur costs
+  # 1.3 dB, 0.06 SSIM and 0.12 m of depth RMSE at seed 0), the detection loss kept off the G-MLP, the gate
+  # floored at 0.5 (the original's alpha V hides the object interiors the NeRF branch never sees and costs 4-7
+  # points of mAP@0.25 here), and depth supervision (`:depth`) at a tenth of the original's weight (at 1 the
+  # L1 in metres drowns the summed squared colour error: 23.5 dB on the held-out views at seed 0 against 25.3 dB
+  # at 0.1, the held-out depth 0.37 against 0.41 m, both measured with the squared error; docs/nerf_branch.md).
   apply_common_variant(c, 'nerf_learns')
 
   h.nms_pre = 500

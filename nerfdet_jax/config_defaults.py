@@ -258,6 +258,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     n = c.nerf
     n.density_activation, n.density_bias, n.alpha_spacing = 'softplus', -1.0, True
     n.color_mode, n.opacity_grad_scale, n.depth_weight = 'residual', 0.0, 0.1
+    n.photometric_loss = 'l1'
     c.model.opacity_floor = 0.5
   elif variant == 'nerf_original':
     # The original's NeRF branch: ReLU density per sample, no spacing, C-MLP colour, detection gradient into

@@ -357,8 +357,13 @@ def test_two_scenes_on_one_device_are_the_mean_of_each_alone(root):
 
 def test_nerf_only_training_raises_the_held_out_psnr(root):
   """A short NeRF-only run on one room (fixed seeds) must render its held-out target view better than the
-  initialisation does: a change that cuts the rendering's gradient path fails here."""
-  config = _tiny(root, 'nerf_only')
+  initialisation does: a change that cuts the rendering's gradient path fails here.
+
+  With the squared colour error: the path from the rendering to the field is the same for both kinds, and the
+  margin was set on it (14.4 -> 18.3 dB). The default's absolute error climbs slower on this room (14.40 -> 16.11
+  dB at step 60, measured), so the same margin would test the loss's speed rather than the path; its own value
+  and gradient are checked in tests/test_losses.py."""
+  config = _tiny(root, 'nerf_only', **{'nerf.photometric_loss': 'l2'})
   model = train_lib.create_model(config)
   variables = train_lib.init_variables(config, model, seed=0)
   batch = _batch(config)
@@ -396,15 +401,15 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   original = _tiny(root, 'nerf_original').nerf
   assert (original.density_activation, original.density_bias, original.alpha_spacing, original.color_mode,
           original.opacity_grad_scale, original.variance_scale, original.n_importance,
-          original.depth_weight) == ('relu', 0.0, False, 'mlp', 1.0, 1.0, 0, 1.0)
+          original.depth_weight, original.photometric_loss) == ('relu', 0.0, False, 'mlp', 1.0, 1.0, 0, 1.0, 'l2')
   scannet = config_utils.load_config('configs/scannet.py:depth').nerf
   assert (scannet.density_activation, scannet.color_mode, scannet.opacity_grad_scale,
-          scannet.depth_weight) == ('relu', 'mlp', 1.0, 1.0)
+          scannet.depth_weight, scannet.photometric_loss) == ('relu', 'mlp', 1.0, 1.0, 'l2')
   learns = config_utils.load_config('configs/scannet.py:nerf_learns')
   default = _tiny(root)
-  assert default.nerf.depth_weight == 0.1
+  assert (default.nerf.depth_weight, default.nerf.photometric_loss) == (0.1, 'l1')
   for key in ('density_activation', 'density_bias', 'alpha_spacing', 'color_mode', 'opacity_grad_scale',
-              'depth_weight'):
+              'depth_weight', 'photometric_loss'):
     assert learns.nerf[key] == default.nerf[key], key
   assert learns.model.opacity_floor == default.model.opacity_floor == 0.5
   assert _tiny(root, 'nerf_original').model.opacity_floor == 0.0
