@@ -211,10 +211,9 @@ def migrate_config_dict(saved: dict, source: str = 'the saved config') -> dict:
       raise IncompatibleCheckpointError(
           f'{source}: head.n_classes is {n_classes} but data.class_names has {len(names)} names; the file is '
           'inconsistent (edited by hand?): make the two agree.')
-  defaults = config_dict(config_defaults.base_config())
-  for section in _BACKFILLED_SECTIONS:
-    for key, value in defaults[section].items():
-      saved.setdefault(section, {}).setdefault(key, value)
+  for section, key, value in _missing_fields(saved):
+    saved.setdefault(section, {})[key] = _plain(value.to_dict() if isinstance(value, ml_collections.ConfigDict)
+                                                else value)
   return saved
 
 
@@ -251,17 +250,23 @@ def check_same_model(saved: dict | None, config: ml_collections.ConfigDict, wher
 _BACKFILLED_SECTIONS = ('eval', 'model', 'nerf', 'runtime')
 
 
+def _missing_fields(config: ml_collections.ConfigDict | dict) -> list[tuple[str, str, Any]]:
+  """(section, field, base_config value) of each config.eval / model / nerf / runtime field that `config` (a
+  ConfigDict or a saved dict) lacks: a run saved before the field existed."""
+  defaults = config_defaults.base_config()
+  return [(section, key, defaults[section][key]) for section in _BACKFILLED_SECTIONS for key in defaults[section]
+          if key not in config.get(section, {})]
+
+
 def with_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
   """`config` with any config.eval / model / nerf / runtime field it lacks (a run saved before the field existed) set to
   its `base_config` value."""
-  defaults = config_defaults.base_config()
-  missing = [(section, key) for section in _BACKFILLED_SECTIONS for key in defaults[section]
-             if key not in config[section]]
+  missing = _missing_fields(config)
   if not missing:
     return config
   config = ml_collections.ConfigDict(config.to_dict())
-  for section, key in missing:
-    config[section][key] = defaults[section][key]
+  for section, key, value in missing:
+    config[section][key] = value
   config.lock()
   return config
 

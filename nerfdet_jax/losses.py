@@ -131,7 +131,9 @@ def detection_losses(cls_logits: Array, ctr_logits: Array, distances: Array, poi
   return {'cls': cls, 'centerness': ctr, 'bbox': bbox, 'n_pos': n_pos}
 
 
-PHOTOMETRIC_KINDS = ('l2', 'l1')
+# The per-channel error of each photometric kind (summed over R, G, B per ray).
+_CHANNEL_ERRORS = {'l2': jnp.square, 'l1': jnp.abs}
+PHOTOMETRIC_KINDS = tuple(_CHANNEL_ERRORS)
 
 
 def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array, kind: str = 'l2') -> Array:
@@ -150,14 +152,10 @@ def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array, kind: str 
   Returns:
     scalar float32; 0 when every ray is masked.
   """
-  error = pred_rgb.astype(jnp.float32) - target_rgb.astype(jnp.float32)
-  if kind == 'l2':
-    per_ray = jnp.sum(jnp.square(error), axis=-1)
-  elif kind == 'l1':
-    per_ray = jnp.sum(jnp.abs(error), axis=-1)
-  else:
+  if kind not in _CHANNEL_ERRORS:
     raise ValueError(f'Unknown photometric loss {kind!r}; known: {", ".join(PHOTOMETRIC_KINDS)}.')
-  return masked_mean(per_ray, mask)
+  error = pred_rgb.astype(jnp.float32) - target_rgb.astype(jnp.float32)
+  return masked_mean(jnp.sum(_CHANNEL_ERRORS[kind](error), axis=-1), mask)
 
 
 def masked_mean(values: Array, mask: Array) -> Array:

@@ -30,6 +30,7 @@ from nerfdet_jax import lifting
 from nerfdet_jax import losses
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
+from nerfdet_jax import train_lib
 from nerfdet_jax.data import pipeline
 from nerfdet_jax.models import gmlp as gmlp_lib
 
@@ -47,14 +48,6 @@ def pooled(images01: jax.Array, stride: int) -> jax.Array:
   """[V, H, W, 3] -> [V, H / s, W / s, 3] average pool (the probe's stand-in for the feature maps)."""
   views, height, width, _ = images01.shape
   return images01.reshape(views, height // stride, stride, width // stride, stride, 3).mean((2, 4))
-
-
-def write_record(workdir: str, line: dict) -> None:
-  """Appends one probe line to <workdir>/metrics.jsonl as a training run's record: 'step', then probe/<key>."""
-  os.makedirs(workdir, exist_ok=True)
-  record = {'step': line['step'], **{f'probe/{k}': v for k, v in line.items() if k != 'step'}}
-  with open(os.path.join(workdir, 'metrics.jsonl'), 'a') as f:
-    f.write(json.dumps(record) + '\n')
 
 
 def main(argv):
@@ -124,6 +117,10 @@ def main(argv):
     scenes.append({k: jnp.asarray(v[0]) for k, v in host_batch.items() if k != 'scene_id'})
     if len(scenes) == _SCENES.value:
       break
+  logger = None
+  if _WORKDIR.value:
+    os.makedirs(_WORKDIR.value, exist_ok=True)
+    logger = train_lib.MetricLogger(_WORKDIR.value)     # metrics.jsonl (probe/<key>) and TensorBoard, as training
   start, history = time.time(), []
   for index in range(_STEPS.value):
     batch = {k: jnp.asarray(v[0]) for k, v in next(loader).items() if k != 'scene_id'}
@@ -134,8 +131,12 @@ def main(argv):
       line = {'step': index + 1, 'loss': round(float(np.mean(history[-50:])), 5), 'psnr': psnr, 'ssim': ssim,
               'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}
       print(json.dumps(line), flush=True)
-      if _WORKDIR.value:
-        write_record(_WORKDIR.value, line)
+      if logger is not None:
+        logger.write(line.pop('step'), line, prefix='probe')
+  for each in (loader, val_loader):
+    each.close()
+  if logger is not None:
+    logger.close()
 
 
 if __name__ == '__main__':
