@@ -44,6 +44,11 @@ RESUMABLE_PREFIXES = ('runtime.', 'eval.', 'data.root', 'data.data_dir', 'model.
                       'train.num_steps', 'train.eval_every_epochs', 'train.eval_max_scenes', 'train.eval_at_end')
 # Fields that change the parameter tree or what a parameter means: eval refuses a --config that differs here.
 MODEL_PREFIXES = ('model.', 'nerf.', 'data.class_names', 'data.image_size')
+# Fields under MODEL_PREFIXES that only weigh or shape the training loss: the weights compute the same outputs
+# whatever they are, so a --config given to evaluate or export a run may differ there.
+LOSS_ONLY_FIELDS = tuple(f'nerf.{name}' for name in (
+    'depth_supervision', 'photometric_weight', 'photometric_loss', 'depth_weight', 'distortion_weight',
+    'coarse_weight', 'feature_grad_scale', 'opacity_grad_scale', 'n_rays'))
 # Saved configs of older runs: fields that moved (old name -> new name) and fields now derived from others.
 _MOVED_FIELDS = {f'{section}.{name}': f'runtime.{name}' for section, names in (
     ('train', ('cpu_devices', 'coordinator_address', 'num_processes', 'process_id', 'log_every', 'checkpoint_every',
@@ -235,11 +240,12 @@ def config_from_dict(saved: dict) -> ml_collections.ConfigDict:
 
 
 def check_same_model(saved: dict | None, config: ml_collections.ConfigDict, where: str) -> None:
-  """Refuses a `config` whose model fields (MODEL_PREFIXES, the pretrained path aside) differ from the `saved`
-  config dict of the weights in `where` (nothing to check when None), listing the differences."""
+  """Refuses a `config` whose model fields (MODEL_PREFIXES, the pretrained path and LOSS_ONLY_FIELDS aside) differ
+  from the `saved` config dict of the weights in `where` (nothing to check when None), listing the differences."""
   if saved is None:
     return
-  diff = diff_configs(saved, config_dict(config), only=MODEL_PREFIXES, ignore=('model.backbone.pretrained',))
+  diff = diff_configs(saved, config_dict(config), only=MODEL_PREFIXES,
+                      ignore=('model.backbone.pretrained',) + LOSS_ONLY_FIELDS)
   if diff:
     raise IncompatibleCheckpointError(f'The config does not match the model of {where!r}:\n{format_diff(diff)}')
 

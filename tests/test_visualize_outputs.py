@@ -256,6 +256,19 @@ def test_a_config_given_for_a_run_saved_before_a_field_existed(tmp_path):
                             str(tmp_path))
 
 
+def test_a_config_that_differs_only_in_loss_weights_matches_the_model(tmp_path):
+  """The loss-only NeRF fields (weights, the loss kind, the training rays) do not change what the weights compute:
+  evaluating a :depth run with the default config is accepted; a field of the network is still refused."""
+  saved = ckpt_lib.config_dict(config_utils.load_config('configs/synthetic.py:tiny,depth', {
+      'nerf.depth_weight': 1.0, 'nerf.photometric_loss': 'l2', 'nerf.n_rays': 32, 'nerf.opacity_grad_scale': 1.0}))
+  config = config_utils.load_config('configs/synthetic.py:tiny')
+  assert saved['nerf']['depth_supervision'] and not config.nerf.depth_supervision
+  ckpt_lib.check_same_model(saved, config, str(tmp_path))
+  with pytest.raises(ckpt_lib.IncompatibleCheckpointError, match=r'nerf\.mlp_width: checkpoint has 32'):
+    ckpt_lib.check_same_model(saved, config_utils.load_config('configs/synthetic.py:tiny', {'nerf.mlp_width': 16}),
+                              str(tmp_path))
+
+
 def test_resume_check_ignores_the_runtime_section(tmp_path):
   config = config_utils.load_config('configs/synthetic.py:tiny')
   ckpt_lib.write_config(str(tmp_path), config)
