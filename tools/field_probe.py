@@ -122,21 +122,25 @@ def main(argv):
     os.makedirs(_WORKDIR.value, exist_ok=True)
     logger = train_lib.MetricLogger(_WORKDIR.value)     # metrics.jsonl (probe/<key>) and TensorBoard, as training
   start, history = time.time(), []
-  for index in range(_STEPS.value):
-    batch = {k: jnp.asarray(v[0]) for k, v in next(loader).items() if k != 'scene_id'}
-    params, opt_state, loss = step(params, opt_state, batch, jax.random.key(_SEED.value * 100003 + index))
-    history.append(float(loss))
-    if (index + 1) % 100 == 0 or index + 1 == _STEPS.value:
-      psnr, ssim, rmse, delta = evaluate(params, scenes)
-      line = {'step': index + 1, 'loss': round(float(np.mean(history[-50:])), 5), 'psnr': psnr, 'ssim': ssim,
-              'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}
-      print(json.dumps(line), flush=True)
-      if logger is not None:
-        logger.write(line.pop('step'), line, prefix='probe')
-  for each in (loader, val_loader):
-    each.close()
-  if logger is not None:
-    logger.close()
+  try:
+    for index in range(_STEPS.value):
+      batch = {k: jnp.asarray(v[0]) for k, v in next(loader).items() if k != 'scene_id'}
+      params, opt_state, loss = step(params, opt_state, batch, jax.random.key(_SEED.value * 100003 + index))
+      history.append(loss)                  # on the device: read back only when a line is printed
+      if (index + 1) % 100 == 0 or index + 1 == _STEPS.value:
+        psnr, ssim, rmse, delta = evaluate(params, scenes)
+        recent = float(np.mean(jax.device_get(history[-50:])))
+        del history[:-50]
+        line = {'step': index + 1, 'loss': round(recent, 5), 'psnr': psnr, 'ssim': ssim,
+                'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}
+        print(json.dumps(line), flush=True)
+        if logger is not None:
+          logger.write(line.pop('step'), line, prefix='probe')
+  finally:
+    for each in (loader, val_loader):
+      each.close()
+    if logger is not None:
+      logger.close()
 
 
 if __name__ == '__main__':
