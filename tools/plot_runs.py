@@ -9,11 +9,13 @@ With --scatter=X,Y it draws one point per run instead: the last logged value of 
 Needs matplotlib (`pip install -e '.[plots]'`).
 """
 
-import json
 import os
 
 from absl import app
 from absl import flags
+
+from nerfdet_jax import cli
+from nerfdet_jax.run_stats import last_value, read_series
 
 _OUT = flags.DEFINE_string('out', None, 'PNG to write.', required=True)
 _PANELS = flags.DEFINE_list('panels', ['train/nerf_psnr', 'train/nerf_depth_mae', 'val/nvs_psnr',
@@ -34,30 +36,13 @@ TITLES = {'train/nerf_psnr': 'NeRF PSNR on the training rays (dB)',
           'probe/depth_rmse': 'field probe: depth RMSE (m)', 'probe/delta_1_25': 'field probe: delta < 1.25'}
 
 
-def read_series(run_dir: str, key: str) -> tuple[list[int], list[float]]:
-  """(steps, values) of one key in a run's metrics.jsonl (the last value logged at a step wins)."""
-  values: dict[int, float] = {}
-  with open(os.path.join(run_dir, 'metrics.jsonl')) as f:
-    for line in f:
-      record = json.loads(line)
-      if key in record and record[key] is not None:
-        values[int(record['step'])] = float(record[key])
-  steps = sorted(values)
-  return steps, [values[s] for s in steps]
-
-
-def last_value(run_dir: str, key: str) -> float | None:
-  """The value of `key` at the last step it was logged at, or None if never."""
-  _, values = read_series(run_dir, key)
-  return values[-1] if values else None
-
-
 def _scatter(plt, runs: list[list[str]], x_key: str, y_key: str) -> None:
   figure, axis = plt.subplots(figsize=(7, 4.5))
   for index, (label, run_dir) in enumerate(runs):
     x, y = last_value(run_dir, x_key), last_value(run_dir, y_key)
     if x is None or y is None:
       raise app.UsageError(f'{run_dir}/metrics.jsonl has no {x_key if x is None else y_key}.')
+    x, y = x[1], y[1]
     axis.plot([x], [y], 'o', color=f'C{index}')
     axis.annotate(label, (x, y), textcoords='offset points', xytext=(5, 4), fontsize=8)
   axis.set_xlabel(TITLES.get(x_key, x_key), fontsize=9)
@@ -120,4 +105,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)
