@@ -147,5 +147,6 @@ def format_markdown(result: dict[str, Any], keys: Sequence[str], points: bool = 
   for label, paired in result.get('paired', {}).items():
     seeds = sorted({s for k in keys for s in paired[k]['seeds']})
     cells = [_cell(paired[k]['mean'], paired[k]['std'], paired[k]['n'], scale(k), digits(k)) for k in keys]
-    lines.append(f'| {label} - {result["reference"]}, paired | {", ".join(map(str, seeds))} | ' + ' | '.join(cells) + ' |')
+    name = f'{label} - {result["reference"]}, paired'
+    lines.append(f'| {name} | {", ".join(map(str, seeds))} | ' + ' | '.join(cells) + ' |')
   return head + '\n'.join(lines) + '\n'

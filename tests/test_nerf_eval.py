@@ -58,6 +58,16 @@ def test_nearest_sources_by_position_and_direction():
   np.testing.assert_array_equal(transforms.nearest_sources(cam2world, 0, 2, metres_per_radian=0.0), [4, 2])
 
 
+def test_foreground_pixels_are_those_before_their_rows_median():
+  depth = np.array([[3.0, 3.0, 3.0, 2.4, 2.6],      # median 3: 2.4 is 0.6 m in front, 2.6 only 0.4
+                    [0.0, 1.0, 4.0, 4.0, 0.0],      # no depth at 0 and 4; median of (1, 4, 4) = 4
+                    [0.0, 0.0, 0.0, 0.0, 0.0]])     # a row without depth has no foreground
+  np.testing.assert_array_equal(nerf_bounds.foreground_pixels(depth),
+                                [[False, False, False, True, False], [False, True, False, False, False],
+                                 [False] * 5])
+  np.testing.assert_array_equal(nerf_bounds.foreground_pixels(depth, gap=0.3)[0], [False] * 3 + [True, True])
+
+
 def _room_views(room, frames, size=(48, 64)):
   intrinsics = synthetic.camera_intrinsics(size)
   out = [synthetic.render_view(room, room.cam2world[f], intrinsics, size) for f in frames]
@@ -86,6 +96,19 @@ def test_view_bounds_on_a_generated_room():
   assert held['min_variance_psnr'] > held['constant_psnr'] + 2
   assert 0.5 < held['true_depth_seen'] <= 1.0
   assert 0 < held['min_variance_depth_within_0.3m'] <= 1.0
+  # View 5 has nothing before the walls: no foreground share to score.
+  assert held['foreground_share'] == 0 and 'min_variance_foreground_within_0.3m' not in held
+  # View 3 has (a piece 0.5 m in front of its row's median depth): the share within 0.3 m is the pixel-weighted
+  # mean of its foreground and background shares.
+  others = [f for f in range(12) if f != 3]
+  third = nerf_bounds.view_bounds(images[3], depth[3], intrinsics[3], world2cam[3], images[others],
+                                  world2cam[others], intrinsics[others], **kwargs)
+  front = nerf_bounds.foreground_pixels(depth[3, 4:-4, 4:-4])
+  share = front[depth[3, 4:-4, 4:-4] > 0].mean()
+  assert third['foreground_share'] == pytest.approx(share) and 0 < share < 0.5
+  np.testing.assert_allclose(third['min_variance_depth_within_0.3m'],
+                             share * third['min_variance_foreground_within_0.3m']
+                             + (1 - share) * third['min_variance_background_within_0.3m'], rtol=1e-5)
   # The constant floor by hand.
   crop = images[5, 4:-4, 4:-4].astype(np.float64) / 255
   mse = np.mean((crop - crop.reshape(-1, 3).mean(0)) ** 2)

@@ -7,7 +7,9 @@ For each evaluation scene (the same views `eval.py --nvs` uses: config.data.eval
 out), renders the held-out target view three ways that need no training (`nerfdet_jax.nerf_bounds`: the sources'
 mean colour at the true surface, the lowest-variance sample of each ray, the image's mean colour), and prints one
 JSON line per scene and the means over scenes. --sources=N keeps the first N source views (e.g. the training
-draw's 10) instead of all of them.
+draw's 10) instead of all of them; --samples=N samples the rays of the lowest-variance bound N times in [near, far].
+The lowest-variance depth is also scored apart on the foreground (pixels more than 0.5 m in front of their row's
+median depth: the furniture before the walls) and the background.
 """
 
 import json
@@ -26,6 +28,8 @@ _CONFIG = cli.define_config_file(
 _SPLIT = flags.DEFINE_string('split', None, 'Split (default: config.data.val_split).')
 _SCENES = flags.DEFINE_integer('scenes', -1, 'Scenes to measure (-1: all).')
 _SOURCES = flags.DEFINE_integer('sources', -1, 'Source views used (-1: all that the evaluation draws).')
+_SAMPLES = flags.DEFINE_integer('samples', 0, 'Samples per ray of the lowest-variance bound (0: config.nerf.n_samples, '
+                                'as the rendering).')
 _OUT = flags.DEFINE_string('out', None, 'Also write the records and means as JSON here.')
 
 
@@ -45,7 +49,8 @@ def main(argv):
       record = nerf_bounds.view_bounds(
           scene['target_images'][view], scene['target_depth'][view], scene['target_intrinsics'][view],
           scene['target_world2cam'][view], scene['images'][keep], scene['world2cam'][keep],
-          scene['intrinsics'][keep], near=n.near, far=n.far, n_samples=n.n_samples, margin=n.margin,
+          scene['intrinsics'][keep], near=n.near, far=n.far,
+          n_samples=_SAMPLES.value or n.n_samples, margin=n.margin,
           min_views=n.min_views)
       record = {'scene_id': str(scene['scene_id']), 'view': view, **{k: round(v, 4) for k, v in record.items()}}
       print(json.dumps(record), flush=True)
