@@ -11,6 +11,7 @@ mmdetection3d's.
 """
 
 from collections.abc import Mapping, Sequence
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -25,6 +26,8 @@ SSIM_FILTER_SIZE = 11
 SSIM_FILTER_SIGMA = 1.5
 SSIM_K1 = 0.01
 SSIM_K2 = 0.03
+# Metres in front of its image row's median depth for a pixel to count as foreground (`foreground_pixels`).
+FOREGROUND_GAP = 0.5
 
 
 # ------------------------------------------------------------------ detection
@@ -371,6 +374,18 @@ def ssim(pred, gt) -> float:
   ssim_map = ((2 * mu_pred * mu_gt + c1) * (2 * covariance + c2)
               / ((mu_pred ** 2 + mu_gt ** 2 + c1) * (var_pred + var_gt + c2)))
   return float(np.mean(ssim_map))
+
+
+def foreground_pixels(depth: np.ndarray, gap: float = FOREGROUND_GAP) -> np.ndarray:
+  """[H, W] bool: pixels with depth whose surface lies more than `gap` metres in front of their image row's
+  median depth (over the row's pixels with depth): furniture before the walls, where a ray crosses one surface
+  and then another behind it. A row with no depth has none."""
+  depth = np.asarray(depth, np.float64)
+  known = np.where(depth > 0, depth, np.nan)
+  with warnings.catch_warnings():
+    warnings.simplefilter('ignore', RuntimeWarning)          # a row without depth: its median is nan
+    median = np.nanmedian(known, axis=1, keepdims=True)
+  return (depth > 0) & (depth < median - gap)
 
 
 def depth_metrics(pred, gt, mask=None) -> dict[str, float]:

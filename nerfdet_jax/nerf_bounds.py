@@ -15,8 +15,6 @@ Each gives PSNR / SSIM (`metrics.psnr`, `metrics.ssim`) on the margin-cropped vi
 `tools/nerf_bounds.py` and beside every novel-view result in the README.
 """
 
-import warnings
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,9 +23,6 @@ from nerfdet_jax import geometry
 from nerfdet_jax import lifting
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
-
-# Metres in front of its image row's median depth for a pixel to count as foreground (`foreground_pixels`).
-FOREGROUND_GAP = 0.5
 
 
 def _pixel_grid(height: int, width: int, margin: int) -> jax.Array:
@@ -87,18 +82,6 @@ def _min_variance_colours(pixels, target_intrinsics, target_world2cam, images, w
 _min_variance_colours = jax.jit(_min_variance_colours, static_argnames=('near', 'far', 'n_samples', 'min_views'))
 
 
-def foreground_pixels(depth: np.ndarray, gap: float = FOREGROUND_GAP) -> np.ndarray:
-  """[H, W] bool: pixels with depth whose surface lies more than `gap` metres in front of their image row's
-  median depth (over the row's pixels with depth): furniture before the walls, where a ray crosses one surface
-  and then another behind it. A row with no depth has none."""
-  depth = np.asarray(depth, np.float64)
-  known = np.where(depth > 0, depth, np.nan)
-  with warnings.catch_warnings():
-    warnings.simplefilter('ignore', RuntimeWarning)          # a row without depth: its median is nan
-    median = np.nanmedian(known, axis=1, keepdims=True)
-  return (depth > 0) & (depth < median - gap)
-
-
 def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intrinsics: np.ndarray,
                 target_world2cam: np.ndarray, images: np.ndarray, world2cam: np.ndarray, intrinsics: np.ndarray, *,
                 near: float, far: float, n_samples: int, margin: int, min_views: int = 2) -> dict[str, float]:
@@ -114,7 +97,7 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
   Returns:
     dict with {true_depth, min_variance, constant}_{psnr, ssim}, true_depth_seen (share of pixels seen by
     >= min_views sources at their surface), min_variance_depth_rmse / _delta_1_25 / _within_0.3m (where the
-    target has depth), foreground_share (`foreground_pixels` among those) and min_variance_{foreground,
+    target has depth), foreground_share (`metrics.foreground_pixels` among those) and min_variance_{foreground,
     background}_within_0.3m (the same share on either side; a side without pixels is left out).
   """
   height, width = target_image.shape[:2]
@@ -147,7 +130,7 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     out['min_variance_depth_rmse'] = depth_metrics['rmse']
     out['min_variance_depth_delta_1_25'] = depth_metrics['delta_1_25']
     out['min_variance_depth_within_0.3m'] = float(np.mean(np.abs(t_best - depth)[has] < 0.3))
-    front = foreground_pixels(depth)
+    front = metrics.foreground_pixels(depth)
     out['foreground_share'] = float(np.mean(front[has]))
     if np.any(front):
       out['min_variance_foreground_within_0.3m'] = float(np.mean(np.abs(t_best - depth)[front] < 0.3))

@@ -10,6 +10,7 @@ from nerfdet_jax import config_utils
 from nerfdet_jax import errors
 from nerfdet_jax import eval_lib
 from nerfdet_jax import novel_views
+from nerfdet_jax import metrics
 from nerfdet_jax import nerf_bounds
 from nerfdet_jax import objective
 from nerfdet_jax import train_lib
@@ -62,10 +63,10 @@ def test_foreground_pixels_are_those_before_their_rows_median():
   depth = np.array([[3.0, 3.0, 3.0, 2.4, 2.6],      # median 3: 2.4 is 0.6 m in front, 2.6 only 0.4
                     [0.0, 1.0, 4.0, 4.0, 0.0],      # no depth at 0 and 4; median of (1, 4, 4) = 4
                     [0.0, 0.0, 0.0, 0.0, 0.0]])     # a row without depth has no foreground
-  np.testing.assert_array_equal(nerf_bounds.foreground_pixels(depth),
+  np.testing.assert_array_equal(metrics.foreground_pixels(depth),
                                 [[False, False, False, True, False], [False, True, False, False, False],
                                  [False] * 5])
-  np.testing.assert_array_equal(nerf_bounds.foreground_pixels(depth, gap=0.3)[0], [False] * 3 + [True, True])
+  np.testing.assert_array_equal(metrics.foreground_pixels(depth, gap=0.3)[0], [False] * 3 + [True, True])
 
 
 def _room_views(room, frames, size=(48, 64)):
@@ -103,7 +104,7 @@ def test_view_bounds_on_a_generated_room():
   others = [f for f in range(12) if f != 3]
   third = nerf_bounds.view_bounds(images[3], depth[3], intrinsics[3], world2cam[3], images[others],
                                   world2cam[others], intrinsics[others], **kwargs)
-  front = nerf_bounds.foreground_pixels(depth[3, 4:-4, 4:-4])
+  front = metrics.foreground_pixels(depth[3, 4:-4, 4:-4])
   share = front[depth[3, 4:-4, 4:-4] > 0].mean()
   assert third['foreground_share'] == pytest.approx(share) and 0 < share < 0.5
   np.testing.assert_allclose(third['min_variance_depth_within_0.3m'],
@@ -143,9 +144,9 @@ def test_evaluate_novel_views_averages_per_scene(tiny, tmp_path):
   results = novel_views.evaluate_novel_views(tiny, model, variables, out_dir=str(tmp_path), render=render)
   assert results['nvs_nearest_scenes'] == tiny.data.synthetic.num_val_scenes
   # By hand: each view rendered alone, averaged per scene, then over scenes.
-  per_scene, per_scene_median = [], []
+  per_scene, per_scene_median, per_scene_sides = [], [], []
   for examples in pipeline.novel_view_examples(tiny, 'validation', 2, 3):
-    values, median_rmse = [], []
+    values, median_rmse, sides = [], [], {'foreground': [], 'background': []}
     for example in examples:
       batch = {k: jnp.asarray(np.asarray(v)[None]) for k, v in example.items() if k != 'scene_id'}
       out = jax.device_get(render(variables, batch, 0))
@@ -155,11 +156,30 @@ def test_evaluate_novel_views_averages_per_scene(tiny, tmp_path):
       gt_depth = example['target_depth'][0, margin:-margin, margin:-margin]
       has = gt_depth > 0
       median_rmse.append(np.sqrt(np.mean((out['median_depth'][has] - gt_depth[has]) ** 2)))
+      # Foreground: more than 0.5 m before the median depth of its row; each side over the views that have it.
+      row_median = np.array([np.median(row[row > 0]) if np.any(row > 0) else -np.inf for row in gt_depth])
+      front = has & (gt_depth < row_median[:, None] - 0.5)
+      for side, mask in (('foreground', front), ('background', has & ~front)):
+        if mask.any():
+          sides[side].append(np.sqrt(np.mean((out['depth'][mask] - gt_depth[mask]) ** 2)))
     per_scene.append(np.mean(values))
     per_scene_median.append(np.mean(median_rmse))
+    per_scene_sides.append({side: np.mean(v) for side, v in sides.items() if v})
   np.testing.assert_allclose(results['nvs_nearest_psnr'], np.mean(per_scene), rtol=1e-4)
   np.testing.assert_allclose(results['nvs_nearest_median_depth_rmse'], np.mean(per_scene_median), rtol=1e-4)
+  for side in ('foreground', 'background'):
+    values = [scene[side] for scene in per_scene_sides if side in scene]
+    assert values, f'no {side} pixels in the tiny rooms\' novel views'
+    np.testing.assert_allclose(results[f'nvs_nearest_depth_{side}_rmse'], np.mean(values), rtol=1e-4)
   assert len(list(tmp_path.glob('nvs/*_novel1_view0.png'))) == tiny.data.synthetic.num_val_scenes
+
+
+def test_mean_records_averages_each_key_over_the_records_that_have_it():
+  records = [{'scene_id': 'a', 'psnr': 20.0, 'depth_background_rmse': 1.0},
+             {'scene_id': 'b', 'psnr': 30.0, 'depth_foreground_rmse': 0.5, 'depth_background_rmse': 3.0},
+             {'scene_id': 'c', 'psnr': np.nan, 'depth_foreground_rmse': 1.5}]
+  assert novel_views.mean_records(records) == {'psnr': 25.0, 'depth_background_rmse': 2.0,
+                                               'depth_foreground_rmse': 1.0}
 
 
 def test_novel_views_render_with_the_evaluation_sample_count(tiny):
