@@ -80,8 +80,9 @@ def compare(runs: Sequence[tuple[str, str]], keys: Sequence[str] = DEFAULT_KEYS,
   """Each label's runs (LABEL, RUN_DIR pairs; several runs per label = seeds), the last logged value of each key.
 
   Returns {'labels': {label: {'runs': [{'run', 'seed', key: [step, value] or None}], 'mean': {key}, 'std': {key},
-  'n': {key}}}, 'reference', 'paired': {label: {key: {'mean', 'std', 'n', 'seeds'}}}}: `paired` (only with
-  `reference`) holds,
+  'n': {key}, 'left_out': {key: seeds}}}, 'reference', 'paired': {label: {key: {'mean', 'std', 'n', 'seeds'}}}}:
+  a label's mean and std of a key are over its runs that logged it at the latest step any of them did (`left_out`:
+  the seeds of the others, e.g. a run still training); `paired` (only with `reference`) holds,
   for every other label, label minus reference over the seeds both have, where both logged the key at the same
   last step (a run stopped early is not paired with a finished one).
   """
@@ -98,11 +99,16 @@ def compare(runs: Sequence[tuple[str, str]], keys: Sequence[str] = DEFAULT_KEYS,
       record[key] = list(found) if found else None
     entry['runs'].append(record)
   for entry in labels.values():
-    entry['mean'], entry['std'], entry['n'] = {}, {}, {}
+    entry['mean'], entry['std'], entry['n'], entry['left_out'] = {}, {}, {}, {}
     for key in keys:
-      values = [r[key][1] for r in entry['runs'] if r[key] is not None]
+      logged = [r for r in entry['runs'] if r[key] is not None]
+      # Only the runs that logged the key as late as the label's furthest run: one still training (or stopped
+      # early) would mix an earlier step into the mean.
+      last = max((r[key][0] for r in logged), default=None)
+      values = [r[key][1] for r in logged if r[key][0] == last]
       entry['mean'][key], entry['std'][key] = mean_std(values)
       entry['n'][key] = len(values)
+      entry['left_out'][key] = [r['seed'] for r in logged if r[key][0] != last]
   out: dict[str, Any] = {'labels': labels}
   if reference is not None:
     if reference not in labels:
@@ -149,4 +155,6 @@ def format_markdown(result: dict[str, Any], keys: Sequence[str], points: bool = 
     cells = [_cell(paired[k]['mean'], paired[k]['std'], paired[k]['n'], scale(k), digits(k)) for k in keys]
     name = f'{label} - {result["reference"]}, paired'
     lines.append(f'| {name} | {", ".join(map(str, seeds))} | ' + ' | '.join(cells) + ' |')
-  return head + '\n'.join(lines) + '\n'
+  notes = [f'{label}, seed {seed}: {key} last logged at an earlier step than the label\'s other runs, left out'
+           for label, entry in result['labels'].items() for key in keys for seed in entry['left_out'][key]]
+  return head + '\n'.join(lines) + '\n' + ''.join(f'\n{note}' for note in notes) + ('\n' if notes else '')

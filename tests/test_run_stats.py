@@ -61,7 +61,9 @@ def test_compare_pairs_by_seed_and_only_runs_that_ended_at_the_same_step(tmp_pat
   assert la['mean']['val/mAP_0.25'] == pytest.approx(0.56)
   assert la['std']['val/mAP_0.25'] == pytest.approx(math.sqrt((0.06 ** 2 + 0.04 ** 2 + 0.02 ** 2) / 2))
   assert la['mean']['val/nvs_psnr'] == pytest.approx(27.5) and la['n']['val/nvs_psnr'] == 3
-  assert lb['n']['val/mAP_0.25'] == 4 and lb['n']['val/nvs_psnr'] == 0
+  # The baseline's seed 1 stopped at step 400: out of its label's mean, named in the table.
+  assert lb['n']['val/mAP_0.25'] == 3 and lb['left_out']['val/mAP_0.25'] == [1] and lb['n']['val/nvs_psnr'] == 0
+  assert lb['mean']['val/mAP_0.25'] == pytest.approx((0.55 + 0.47 + 0.40) / 3)
   paired = result['paired']['a']['val/mAP_0.25']
   assert sorted(paired['seeds']) == [0, 2]                          # seed 1's baseline ended at step 400
   assert paired['mean'] == pytest.approx(((0.50 - 0.47) + (0.58 - 0.55)) / 2)
@@ -71,6 +73,7 @@ def test_compare_pairs_by_seed_and_only_runs_that_ended_at_the_same_step(tmp_pat
   table = run_stats.format_markdown(result, keys)
   assert '| a | 0, 1, 2 | 56.0 +- 5.3 (3) | 27.500 +- 0.500 (3) |' in table
   assert '| a - base, paired | 0, 2 | 3.0 +- 0.0 (2) |  |' in table
+  assert 'base, seed 1: val/mAP_0.25 last logged at an earlier step' in table
 
 
 def test_bad_runs_are_refused_naming_the_file(tmp_path):
