@@ -11,6 +11,8 @@ import math
 import os
 from typing import Any, Sequence
 
+import numpy as np
+
 from nerfdet_jax import errors
 
 METRICS_FILE = 'metrics.jsonl'
@@ -26,9 +28,10 @@ def _metrics_path(run_dir: str) -> str:
   return path
 
 
-def read_series(run_dir: str, key: str) -> tuple[list[int], list[float]]:
-  """(steps, values) of one key in a run's metrics.jsonl, sorted by step (the last value logged at a step wins)."""
-  values: dict[int, float] = {}
+def read_metrics(run_dir: str) -> dict[str, tuple[list[int], list[float]]]:
+  """Every key of a run's metrics.jsonl (`step` aside): key -> (steps, values), sorted by step, the last value
+  logged at a step winning; a None value counts as not logged. The file is read once."""
+  series: dict[str, dict[int, float]] = {}
   path = _metrics_path(run_dir)
   with open(path) as f:
     for number, line in enumerate(f, 1):
@@ -39,16 +42,25 @@ def read_series(run_dir: str, key: str) -> tuple[list[int], list[float]]:
       except json.JSONDecodeError as error:
         raise errors.InputError(f'{path}, line {number}: not JSON ({error.msg}); the file is damaged (a '
                                 'training killed mid-write leaves at most its last line so: delete that line).')
-      if record.get(key) is not None:
-        values[int(record['step'])] = float(record[key])
-  steps = sorted(values)
-  return steps, [values[s] for s in steps]
+      step = int(record['step'])
+      for key, value in record.items():
+        if key != 'step' and value is not None:
+          series.setdefault(key, {})[step] = float(value)
+  return {key: (sorted(by_step), [by_step[s] for s in sorted(by_step)]) for key, by_step in series.items()}
+
+
+def read_series(run_dir: str, key: str) -> tuple[list[int], list[float]]:
+  """(steps, values) of one key in a run's metrics.jsonl (`read_metrics`); empty lists if never logged."""
+  return read_metrics(run_dir).get(key, ([], []))
+
+
+def _last(series: tuple[list[int], list[float]] | None) -> tuple[int, float] | None:
+  return (series[0][-1], series[1][-1]) if series and series[0] else None
 
 
 def last_value(run_dir: str, key: str) -> tuple[int, float] | None:
   """(step, value) of `key` at the last step it was logged at, or None if never."""
-  steps, values = read_series(run_dir, key)
-  return (steps[-1], values[-1]) if steps else None
+  return _last(read_metrics(run_dir).get(key))
 
 
 def run_seed(run_dir: str) -> int:
@@ -66,13 +78,9 @@ def run_seed(run_dir: str) -> int:
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
   """The mean and the sample standard deviation (n - 1 in the denominator; nan below two values)."""
-  n = len(values)
-  if n == 0:
-    return math.nan, math.nan
-  mean = sum(values) / n
-  if n < 2:
-    return mean, math.nan
-  return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
+  values = np.asarray(values, np.float64)
+  mean = float(np.mean(values)) if values.size else math.nan
+  return mean, float(np.std(values, ddof=1)) if values.size > 1 else math.nan
 
 
 def compare(runs: Sequence[tuple[str, str]], keys: Sequence[str] = DEFAULT_KEYS,
@@ -94,8 +102,9 @@ def compare(runs: Sequence[tuple[str, str]], keys: Sequence[str] = DEFAULT_KEYS,
       raise errors.InputError(f'Two runs labelled {label!r} have seed {seed} ({run_dir} and an earlier one): give '
                               'each label one run per seed.')
     record: dict[str, Any] = {'run': run_dir, 'seed': seed}
+    series = read_metrics(run_dir)
     for key in keys:
-      found = last_value(run_dir, key)
+      found = _last(series.get(key))
       record[key] = list(found) if found else None
     entry['runs'].append(record)
   for entry in labels.values():

@@ -10,13 +10,13 @@ logged at the same step are paired). mAP is printed in points. --json writes the
 (nerfdet_jax.run_stats.compare) too.
 """
 
-import json
 import os
 
 from absl import app
 from absl import flags
 
 from nerfdet_jax import cli
+from nerfdet_jax import files
 from nerfdet_jax import run_stats
 
 _KEYS = flags.DEFINE_list('keys', list(run_stats.DEFAULT_KEYS), 'metrics.jsonl keys to compare.')
@@ -31,10 +31,9 @@ def main(argv):
   result = run_stats.compare([tuple(r) for r in runs], _KEYS.value, _REFERENCE.value)
   print(run_stats.format_markdown(result, _KEYS.value), end='')
   if _JSON.value:
-    os.makedirs(os.path.dirname(os.path.abspath(_JSON.value)), exist_ok=True)
-    with open(_JSON.value + '.tmp', 'w') as f:
-      json.dump(result, f, indent=1)
-    os.replace(_JSON.value + '.tmp', _JSON.value)
+    files.ensure_writable_dir(os.path.dirname(os.path.abspath(_JSON.value)), 'The --json folder',
+                              'pass --json=<a file in a writable folder>.')
+    files.write_json_atomic(_JSON.value, result)
     print(f'Wrote {_JSON.value}')
 
 

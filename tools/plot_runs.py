@@ -15,7 +15,7 @@ from absl import app
 from absl import flags
 
 from nerfdet_jax import cli
-from nerfdet_jax.run_stats import last_value, read_series
+from nerfdet_jax.run_stats import read_metrics
 
 _OUT = flags.DEFINE_string('out', None, 'PNG to write.', required=True)
 _PANELS = flags.DEFINE_list('panels', ['train/nerf_psnr', 'train/nerf_depth_mae', 'val/nvs_psnr',
@@ -39,10 +39,10 @@ TITLES = {'train/nerf_psnr': 'NeRF PSNR on the training rays (dB)',
 def _scatter(plt, runs: list[list[str]], x_key: str, y_key: str) -> None:
   figure, axis = plt.subplots(figsize=(7, 4.5))
   for index, (label, run_dir) in enumerate(runs):
-    x, y = last_value(run_dir, x_key), last_value(run_dir, y_key)
-    if x is None or y is None:
-      raise app.UsageError(f'{run_dir}/metrics.jsonl has no {x_key if x is None else y_key}.')
-    x, y = x[1], y[1]
+    series = read_metrics(run_dir)
+    if x_key not in series or y_key not in series:
+      raise app.UsageError(f'{run_dir}/metrics.jsonl has no {x_key if x_key not in series else y_key}.')
+    x, y = series[x_key][1][-1], series[y_key][1][-1]
     axis.plot([x], [y], 'o', color=f'C{index}')
     axis.annotate(label, (x, y), textcoords='offset points', xytext=(5, 4), fontsize=8)
   axis.set_xlabel(TITLES.get(x_key, x_key), fontsize=9)
@@ -80,10 +80,11 @@ def main(argv):
   columns = 2
   rows = (len(panels) + columns - 1) // columns
   figure, axes = plt.subplots(rows, columns, figsize=(6 * columns, 3.2 * rows), squeeze=False)
+  metrics = {run_dir: read_metrics(run_dir) for _, run_dir in runs}     # each file read once
   for axis, key in zip(axes.flat, panels):
     drawn = set()
     for label, run_dir in runs:
-      steps, values = read_series(run_dir, key)
+      steps, values = metrics[run_dir].get(key, ([], []))
       if not steps:
         continue
       if key.startswith('train/'):
