@@ -214,7 +214,7 @@ class Evaluator:
       results = {k: float(v) for k, v in results.items()}
     results['num_scenes'] = num_evaluated
     if nvs_records:
-      results.update({f'nvs_{key}': value for key, value in novel_views.mean_records(nvs_records).items()})
+      results.update({f'nvs_{key}': value for key, value in metrics.mean_records(nvs_records).items()})
     if nvs and config.eval.nvs_protocol == 'nearest':
       results.update(novel_views.evaluate_novel_views(config, self.model, variables, split=split,
                                                       max_scenes=max_scenes, out_dir=out_dir, render=render))

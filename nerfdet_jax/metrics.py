@@ -388,6 +388,15 @@ def foreground_pixels(depth: np.ndarray, gap: float = FOREGROUND_GAP) -> np.ndar
   return (depth > 0) & (depth < median - gap)
 
 
+def mean_records(records: list[dict]) -> dict[str, float]:
+  """The mean of each metric over the records where it is not nan (`scene_id` aside), in the order the keys first
+  appear; a record without a key (a view without depth has no `depth_*`) counts as nan there."""
+  keys = list(dict.fromkeys(key for record in records for key in record if key != 'scene_id'))
+  with warnings.catch_warnings():
+    warnings.simplefilter('ignore', RuntimeWarning)          # a metric that is nan in every record stays nan
+    return {key: float(np.nanmean([r.get(key, np.nan) for r in records])) for key in keys}
+
+
 def depth_metrics(pred, gt, mask=None) -> dict[str, float]:
   """Depth errors over the pixels with gt > 0 (and mask).
 

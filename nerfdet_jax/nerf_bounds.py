@@ -98,7 +98,7 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     dict with {true_depth, min_variance, constant}_{psnr, ssim}, true_depth_seen (share of pixels seen by
     >= min_views sources at their surface), min_variance_depth_rmse / _delta_1_25 / _within_0.3m (where the
     target has depth), foreground_share (`metrics.foreground_pixels` among those) and min_variance_{foreground,
-    background}_within_0.3m (the same share on either side; a side without pixels is left out).
+    background}_within_0.3m (the same share on either side; nan for a side without pixels).
   """
   height, width = target_image.shape[:2]
   pixels = _pixel_grid(height, width, margin)
@@ -132,10 +132,9 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     out['min_variance_depth_within_0.3m'] = float(np.mean(np.abs(t_best - depth)[has] < 0.3))
     front = metrics.foreground_pixels(depth)
     out['foreground_share'] = float(np.mean(front[has]))
-    if np.any(front):
-      out['min_variance_foreground_within_0.3m'] = float(np.mean(np.abs(t_best - depth)[front] < 0.3))
-    if np.any(has & ~front):
-      out['min_variance_background_within_0.3m'] = float(np.mean(np.abs(t_best - depth)[has & ~front] < 0.3))
+    for side, mask in (('foreground', front), ('background', has & ~front)):
+      out[f'min_variance_{side}_within_0.3m'] = (float(np.mean(np.abs(t_best - depth)[mask] < 0.3))
+                                                 if np.any(mask) else float('nan'))
     mean, n_views = jax.device_get(_true_depth_colours(
         pixels, jnp.asarray(depth.reshape(-1)), target_intrinsics, target_world2cam, sources, world2cam,
         intrinsics))

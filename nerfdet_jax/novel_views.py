@@ -6,7 +6,6 @@
 import functools
 import os
 from typing import Any
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -82,13 +81,12 @@ def render_novel_views(config, model, variables, host_batch, out_dir, render=Non
                                                                             gt_depth).items()})
         record.update({f'median_depth_{k}': val for k, val in metrics.depth_metrics(
             np.asarray(out['median_depth']), gt_depth).items()})
-        # Apart on the furniture before the walls (`metrics.foreground_pixels`) and on the rest; a view with none
-        # of one side leaves its keys out (averages over the views that have it).
+        # Apart on the furniture before the walls (`metrics.foreground_pixels`) and on the rest; a side without
+        # pixels is nan (depth_metrics), which the means over views leave out.
         front = metrics.foreground_pixels(gt_depth)
         for side, mask in (('foreground', front), ('background', ~front)):
-          if np.any(mask & (gt_depth > 0)):
-            side_metrics = metrics.depth_metrics(np.asarray(out['depth']), gt_depth, mask)
-            record.update({f'depth_{side}_{k}': side_metrics[k] for k in ('rmse', 'delta_1_25')})
+          side_metrics = metrics.depth_metrics(np.asarray(out['depth']), gt_depth, mask)
+          record.update({f'depth_{side}_{k}': side_metrics[k] for k in ('rmse', 'delta_1_25')})
       records.append(record)
       if out_dir and jax.process_index() == 0:
         folder = os.path.join(out_dir, 'nvs')
@@ -100,15 +98,6 @@ def render_novel_views(config, model, variables, host_batch, out_dir, render=Non
         depth_mm = np.concatenate([np.asarray(out['depth']), gt_depth], axis=1) * 1000.0
         cv2.imwrite(os.path.join(folder, f'{name}_depth.png'), np.clip(depth_mm, 0, 65535).astype(np.uint16))
   return records
-
-
-def mean_records(records: list[dict]) -> dict[str, float]:
-  """The mean of each metric over the records that have it (`scene_id` aside), in the order the keys first
-  appear: a view without foreground pixels, say, leaves out its `depth_foreground_*` and counts for the others."""
-  keys = list(dict.fromkeys(key for record in records for key in record if key != 'scene_id'))
-  with warnings.catch_warnings():
-    warnings.simplefilter('ignore', RuntimeWarning)          # a metric that is nan in every record stays nan
-    return {key: float(np.nanmean([r.get(key, np.nan) for r in records])) for key in keys}
 
 
 def evaluate_novel_views(config: ml_collections.ConfigDict, model, variables: dict, *, split: str | None = None,
@@ -132,7 +121,7 @@ def evaluate_novel_views(config: ml_collections.ConfigDict, model, variables: di
       host_batch = {key: np.asarray(value)[None] for key, value in example.items()}
       host_batch['scene_id'] = np.asarray([f'{example["scene_id"]}_novel{k}'])
       records.extend(render_novel_views(config, model, variables, host_batch, folder, render=render))
-    per_scene.append(mean_records(records))
-  results = {f'nvs_nearest_{key}': value for key, value in mean_records(per_scene).items()}
+    per_scene.append(metrics.mean_records(records))
+  results = {f'nvs_nearest_{key}': value for key, value in metrics.mean_records(per_scene).items()}
   results['nvs_nearest_scenes'] = len(per_scene)
   return results

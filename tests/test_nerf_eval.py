@@ -98,7 +98,7 @@ def test_view_bounds_on_a_generated_room():
   assert 0.5 < held['true_depth_seen'] <= 1.0
   assert 0 < held['min_variance_depth_within_0.3m'] <= 1.0
   # View 5 has nothing before the walls: no foreground share to score.
-  assert held['foreground_share'] == 0 and 'min_variance_foreground_within_0.3m' not in held
+  assert held['foreground_share'] == 0 and np.isnan(held['min_variance_foreground_within_0.3m'])
   # View 3 has (a piece 0.5 m in front of its row's median depth): the share within 0.3 m is the pixel-weighted
   # mean of its foreground and background shares.
   others = [f for f in range(12) if f != 3]
@@ -178,7 +178,7 @@ def test_mean_records_averages_each_key_over_the_records_that_have_it():
   records = [{'scene_id': 'a', 'psnr': 20.0, 'depth_background_rmse': 1.0},
              {'scene_id': 'b', 'psnr': 30.0, 'depth_foreground_rmse': 0.5, 'depth_background_rmse': 3.0},
              {'scene_id': 'c', 'psnr': np.nan, 'depth_foreground_rmse': 1.5}]
-  assert novel_views.mean_records(records) == {'psnr': 25.0, 'depth_background_rmse': 2.0,
+  assert metrics.mean_records(records) == {'psnr': 25.0, 'depth_background_rmse': 2.0,
                                                'depth_foreground_rmse': 1.0}
 
 

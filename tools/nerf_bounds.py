@@ -16,9 +16,10 @@ import json
 
 from absl import app
 from absl import flags
-import numpy as np
 
 from nerfdet_jax import cli
+from nerfdet_jax import files
+from nerfdet_jax import metrics
 from nerfdet_jax import nerf_bounds
 from nerfdet_jax.data import pipeline
 
@@ -57,14 +58,13 @@ def main(argv):
       records.append(record)
     if 0 < _SCENES.value <= len({r['scene_id'] for r in records}):
       break
-  keys = [k for k in records[0] if k not in ('scene_id', 'view')]
-  means = {k: round(float(np.nanmean([r.get(k, np.nan) for r in records])), 4) for k in keys}
-  summary = {'data_root': str(config.data.root), 'split': _SPLIT.value or config.data.val_split, 'scenes': len({r['scene_id'] for r in records}),
-             'sources': _SOURCES.value, 'mean': means}
+  per_view = [{k: v for k, v in r.items() if k != 'view'} for r in records]
+  means = {k: round(v, 4) for k, v in metrics.mean_records(per_view).items()}
+  summary = {'data_root': str(config.data.root), 'split': _SPLIT.value or config.data.val_split,
+             'scenes': len({r['scene_id'] for r in records}), 'sources': _SOURCES.value, 'mean': means}
   print(json.dumps(summary))
   if _OUT.value:
-    with open(_OUT.value, 'w') as f:
-      json.dump({'records': records, **summary}, f, indent=1)
+    files.write_json_atomic(_OUT.value, {'records': records, **summary})
 
 
 if __name__ == '__main__':
