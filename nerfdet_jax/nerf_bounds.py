@@ -98,7 +98,7 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     dict with {true_depth, min_variance, constant}_{psnr, ssim}, true_depth_seen (share of pixels seen by
     >= min_views sources at their surface), min_variance_depth_rmse / _delta_1_25 / _within_0.3m (where the
     target has depth), foreground_share (`metrics.foreground_pixels` among those) and min_variance_{foreground,
-    background}_within_0.3m (the same share on either side; nan for a side without pixels).
+    background}_{within_0.3m, rmse, delta_1_25} (the same on either side; nan for a side without pixels).
   """
   height, width = target_image.shape[:2]
   pixels = _pixel_grid(height, width, margin)
@@ -135,6 +135,9 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     for side, mask in (('foreground', front), ('background', has & ~front)):
       out[f'min_variance_{side}_within_0.3m'] = (float(np.mean(np.abs(t_best - depth)[mask] < 0.3))
                                                  if np.any(mask) else float('nan'))
+      side_metrics = metrics.depth_metrics(t_best, depth, mask)        # nan for a side without pixels
+      out[f'min_variance_{side}_rmse'] = side_metrics['rmse']
+      out[f'min_variance_{side}_delta_1_25'] = side_metrics['delta_1_25']
     mean, n_views = jax.device_get(_true_depth_colours(
         pixels, jnp.asarray(depth.reshape(-1)), target_intrinsics, target_world2cam, sources, world2cam,
         intrinsics))

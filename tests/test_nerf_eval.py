@@ -99,6 +99,8 @@ def test_view_bounds_on_a_generated_room():
   assert 0 < held['min_variance_depth_within_0.3m'] <= 1.0
   # View 5 has nothing before the walls: no foreground share to score.
   assert held['foreground_share'] == 0 and np.isnan(held['min_variance_foreground_within_0.3m'])
+  assert np.isnan(held['min_variance_foreground_rmse']) and np.isnan(held['min_variance_foreground_delta_1_25'])
+  assert held['min_variance_background_rmse'] == pytest.approx(held['min_variance_depth_rmse'])
   # View 3 has (a piece 0.5 m in front of its row's median depth): the share within 0.3 m is the pixel-weighted
   # mean of its foreground and background shares.
   others = [f for f in range(12) if f != 3]
@@ -110,6 +112,13 @@ def test_view_bounds_on_a_generated_room():
   np.testing.assert_allclose(third['min_variance_depth_within_0.3m'],
                              share * third['min_variance_foreground_within_0.3m']
                              + (1 - share) * third['min_variance_background_within_0.3m'], rtol=1e-5)
+  # So are delta1 and the squared error (the RMSE's square) of the two sides.
+  np.testing.assert_allclose(third['min_variance_depth_delta_1_25'],
+                             share * third['min_variance_foreground_delta_1_25']
+                             + (1 - share) * third['min_variance_background_delta_1_25'], rtol=1e-5)
+  np.testing.assert_allclose(third['min_variance_depth_rmse'] ** 2,
+                             share * third['min_variance_foreground_rmse'] ** 2
+                             + (1 - share) * third['min_variance_background_rmse'] ** 2, rtol=1e-5)
   # The constant floor by hand.
   crop = images[5, 4:-4, 4:-4].astype(np.float64) / 255
   mse = np.mean((crop - crop.reshape(-1, 3).mean(0)) ** 2)

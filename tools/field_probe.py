@@ -8,7 +8,9 @@ G-MLP sees [mean RGB, mean pooled RGB, exp(-k var) of both] and the PE of the po
 config.nerf's width, encodings, density activation / bias and colour mode) is trained with Adam (config.optim.lr)
 on the photometric loss (config.nerf.photometric_loss) of config.nerf.n_rays rays per training scene drawn as the
 training pipeline draws them, and every 100 steps renders the held-out view of the first --scenes evaluation scenes
-(all their sources) and prints one JSON line: training loss, PSNR, SSIM, depth RMSE and delta < 1.25. It separates
+(all their sources) and prints one JSON line: training loss, PSNR, SSIM, depth RMSE and delta < 1.25 (over all the
+pixels with depth, and apart on the foreground and the rest, `metrics.foreground_pixels`, with the foreground's
+share of the pixels with depth). It separates
 what the field's parametrisation can learn from the whole model's dynamics (backbone, detector): the README's "What
 the NeRF branch learns" quotes it.
 """
@@ -98,15 +100,23 @@ def main(argv):
         spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius)
 
   def evaluate(params, scenes):
-    values = []
+    records = []
     for batch in scenes:
       out = jax.device_get(render(params, batch))
       crop = (slice(n.margin, -n.margin or None),) * 2
       gt = np.asarray(batch['target_images'][0])[crop] / 255.0
-      depth = metrics.depth_metrics(np.asarray(out['depth']), np.asarray(batch['target_depth'][0])[crop])
+      gt_depth = np.asarray(batch['target_depth'][0])[crop]
+      depth = metrics.depth_metrics(np.asarray(out['depth']), gt_depth)
       rgb = np.clip(out['rgb'], 0, 1)
-      values.append((metrics.psnr(rgb, gt), metrics.ssim(rgb, gt), depth['rmse'], depth['delta_1_25']))
-    return [round(float(v), 3) for v in np.nanmean(values, axis=0)]
+      record = {'psnr': metrics.psnr(rgb, gt), 'ssim': metrics.ssim(rgb, gt), 'depth_rmse': depth['rmse'],
+                'delta_1_25': depth['delta_1_25']}
+      front = metrics.foreground_pixels(gt_depth)        # furniture before the walls, as eval.py --nvs splits it
+      record['foreground_share'] = float(np.mean(front[gt_depth > 0])) if np.any(gt_depth > 0) else float('nan')
+      for side, mask in (('foreground', front), ('background', ~front)):
+        part = metrics.depth_metrics(np.asarray(out['depth']), gt_depth, mask)
+        record[f'{side}_rmse'], record[f'{side}_delta_1_25'] = part['rmse'], part['delta_1_25']
+      records.append(record)
+    return {key: round(value, 3) for key, value in metrics.mean_records(records).items()}
 
   loader = pipeline.make_loader(config, config.data.train_split, train=True, batch_size=1, process_index=0,
                                 process_count=1)
@@ -128,11 +138,10 @@ def main(argv):
       params, opt_state, loss = step(params, opt_state, batch, jax.random.key(_SEED.value * 100003 + index))
       history.append(loss)                  # on the device: read back only when a line is printed
       if (index + 1) % 100 == 0 or index + 1 == _STEPS.value:
-        psnr, ssim, rmse, delta = evaluate(params, scenes)
         recent = float(np.mean(jax.device_get(history[-50:])))
         del history[:-50]
-        line = {'step': index + 1, 'loss': round(recent, 5), 'psnr': psnr, 'ssim': ssim,
-                'depth_rmse': rmse, 'delta_1_25': delta, 'seconds': round(time.time() - start)}
+        line = {'step': index + 1, 'loss': round(recent, 5), **evaluate(params, scenes),
+                'seconds': round(time.time() - start)}
         print(json.dumps(line), flush=True)
         if logger is not None:
           logger.write(line.pop('step'), line, prefix='probe')
