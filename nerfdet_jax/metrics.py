@@ -388,6 +388,17 @@ def foreground_pixels(depth: np.ndarray, gap: float = FOREGROUND_GAP) -> np.ndar
   return (depth > 0) & (depth < median - gap)
 
 
+def depth_metrics_by_side(pred, gt, gap: float = FOREGROUND_GAP) -> dict[str, float]:
+  """`depth_metrics`' RMSE and delta < 1.25 apart on the foreground (`foreground_pixels` of gt) and on the rest:
+  {foreground, background}_{rmse, delta_1_25}; nan for a side without pixels."""
+  front = foreground_pixels(gt, gap)
+  out = {}
+  for side, mask in (('foreground', front), ('background', ~front)):
+    side_metrics = depth_metrics(pred, gt, mask)
+    out.update({f'{side}_{key}': side_metrics[key] for key in ('rmse', 'delta_1_25')})
+  return out
+
+
 def mean_records(records: list[dict]) -> dict[str, float]:
   """The mean of each metric over the records where it is not nan (`scene_id` aside), in the order the keys first
   appear; a record without a key (a view without depth has no `depth_*`) counts as nan there."""

@@ -135,9 +135,7 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     for side, mask in (('foreground', front), ('background', has & ~front)):
       out[f'min_variance_{side}_within_0.3m'] = (float(np.mean(np.abs(t_best - depth)[mask] < 0.3))
                                                  if np.any(mask) else float('nan'))
-      side_metrics = metrics.depth_metrics(t_best, depth, mask)        # nan for a side without pixels
-      out[f'min_variance_{side}_rmse'] = side_metrics['rmse']
-      out[f'min_variance_{side}_delta_1_25'] = side_metrics['delta_1_25']
+    out.update({f'min_variance_{key}': value for key, value in metrics.depth_metrics_by_side(t_best, depth).items()})
     mean, n_views = jax.device_get(_true_depth_colours(
         pixels, jnp.asarray(depth.reshape(-1)), target_intrinsics, target_world2cam, sources, world2cam,
         intrinsics))

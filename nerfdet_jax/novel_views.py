@@ -83,10 +83,8 @@ def render_novel_views(config, model, variables, host_batch, out_dir, render=Non
             np.asarray(out['median_depth']), gt_depth).items()})
         # Apart on the furniture before the walls (`metrics.foreground_pixels`) and on the rest; a side without
         # pixels is nan (depth_metrics), which the means over views leave out.
-        front = metrics.foreground_pixels(gt_depth)
-        for side, mask in (('foreground', front), ('background', ~front)):
-          side_metrics = metrics.depth_metrics(np.asarray(out['depth']), gt_depth, mask)
-          record.update({f'depth_{side}_{k}': side_metrics[k] for k in ('rmse', 'delta_1_25')})
+        record.update({f'depth_{key}': value for key, value in metrics.depth_metrics_by_side(
+            np.asarray(out['depth']), gt_depth).items()})
       records.append(record)
       if out_dir and jax.process_index() == 0:
         folder = os.path.join(out_dir, 'nvs')

@@ -112,9 +112,7 @@ def main(argv):
                 'delta_1_25': depth['delta_1_25']}
       front = metrics.foreground_pixels(gt_depth)        # furniture before the walls, as eval.py --nvs splits it
       record['foreground_share'] = float(np.mean(front[gt_depth > 0])) if np.any(gt_depth > 0) else float('nan')
-      for side, mask in (('foreground', front), ('background', ~front)):
-        part = metrics.depth_metrics(np.asarray(out['depth']), gt_depth, mask)
-        record[f'{side}_rmse'], record[f'{side}_delta_1_25'] = part['rmse'], part['delta_1_25']
+      record.update(metrics.depth_metrics_by_side(np.asarray(out['depth']), gt_depth))
       records.append(record)
     return {key: round(value, 3) for key, value in metrics.mean_records(records).items()}
 
