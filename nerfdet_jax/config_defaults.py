@@ -149,6 +149,12 @@ def base_config() -> ml_collections.ConfigDict:
   n.contrast_radius = 0                 # > 0: the G-MLP also reads `lifting.variance_contrast` of the colour
                                         # variance, over +-radius samples along each ray and +-radius voxels along
                                         # each grid axis (a comparison with the points around; original: 0, none)
+  n.context_channels = 0                # > 0: the density gets a spatial context, a 3D CNN over the view
+                                        # statistics of a lattice over the detector's grid, sampled trilinearly
+                                        # at every field point and appended to its statistics
+                                        # (`models.gmlp.StatisticsContext`; original: 0, a per-point field)
+  n.context_layers = 3                  # 3x3x3 convolutions of the context CNN (receptive field 2 layers + 1)
+  n.context_subdivision = 1             # lattice points per detector voxel edge (1: the detector's grid)
   n.alpha_spacing = False               # alpha = 1 - exp(-sigma delta), delta the samples' spacing in metres on
                                         # rays and the mean voxel edge at voxels (original: False, delta = 1)
   n.n_importance = 0                    # coarse-to-fine: samples per ray placed by the coarse weights, rendered

@@ -426,6 +426,36 @@ def bilinear_sample_zeros(image: Array, xy: Array) -> Array:
           + (tap(x0, y0 + 1) * (1.0 - fx) + tap(x0 + 1, y0 + 1) * fx) * fy)
 
 
+def trilinear_sample_zeros(grid: Array, coords: Array) -> Array:
+  """Trilinear sample of a lattice at continuous index coordinates with zero padding: each of the eight corners
+  that falls outside the lattice contributes 0 (so the value fades to 0 over the last cell and is 0 beyond).
+
+  Args:
+    grid: [X, Y, Z, C] values at the lattice points (i, j, k).
+    coords: [N, 3] continuous (i, j, k) coordinates, e.g. (point - lattice origin) / spacing.
+
+  Returns:
+    [N, C] float32; at integer coordinates inside the lattice, exactly the lattice values.
+  """
+  sizes = grid.shape[:3]
+  channels = grid.shape[-1]
+  flat = jnp.reshape(grid, (-1, channels))
+  coords = coords.astype(jnp.float32)
+  lower = jnp.floor(coords)
+  frac = coords - lower
+  out = jnp.zeros((coords.shape[0], channels), jnp.float32)
+  for corner in range(8):
+    offset = jnp.asarray([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1], jnp.float32)
+    index = lower + offset
+    inside = jnp.all((index >= 0) & (index <= jnp.asarray(sizes, jnp.float32) - 1), axis=-1)
+    clipped = jnp.clip(index, 0, jnp.asarray(sizes, jnp.float32) - 1).astype(jnp.int32)
+    linear = (clipped[:, 0] * sizes[1] + clipped[:, 1]) * sizes[2] + clipped[:, 2]
+    weight = jnp.prod(jnp.where(offset > 0, frac, 1.0 - frac), axis=-1)
+    values = jnp.take(flat, linear, axis=0, mode='clip').astype(jnp.float32)
+    out = out + jnp.where(inside, weight, 0.0)[:, None] * values
+  return out
+
+
 def original_ray_statistics(points: Array, colors: Array, mapped: Array, world2cam: Array, intrinsics: Array,
                             image_hw: tuple[int, int], *, remat: bool = True) -> tuple[Array, Array]:
   """The G-MLP input at ray samples exactly as the original computes it (`config.model.original.ray_statistics`).

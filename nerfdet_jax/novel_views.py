@@ -3,7 +3,6 @@
 (`render_novel_views`), and the paper's protocol of novel views rendered from their nearest sources
 (`evaluate_novel_views`)."""
 
-import functools
 import os
 from typing import Any
 
@@ -30,7 +29,6 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
   samples (config.eval.nvs_samples per ray, or config.nerf.n_samples when 0), in chunks of config.nerf.render_chunk
   rays."""
   n = config.nerf
-  gmlp = gmlp_lib.from_config(n)
   n_samples = int(config.eval.nvs_samples) or n.n_samples
   if n_samples < 2:
     raise errors.ConfigError(f'config.eval.nvs_samples must be 0 (nerf.n_samples) or >= 2, got {n_samples}.')
@@ -38,7 +36,7 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
   def render(variables, batch, target_index):
     outputs = model.apply(variables, batch, train=False, render=False, return_fields=True)
     fields = outputs['fields']
-    field_fn = functools.partial(gmlp_lib.field_fn, gmlp, fields['gmlp'])
+    field_fn = gmlp_lib.scene_field_fn(n, fields)
     intr = batch['target_intrinsics'][0, target_index].astype(jnp.float32)
     w2c = batch['target_world2cam'][0, target_index].astype(jnp.float32)
     return rendering.render_image(

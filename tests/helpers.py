@@ -2,6 +2,8 @@
 
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from nerfdet_jax import geometry
@@ -68,3 +70,15 @@ def window_min(values, radius):
     box = tuple(slice(max(0, i - radius), i + radius + 1) for i in index)
     out[index] = values[box].min()
   return out
+
+
+def reference_context(params, grid, layers):
+  """The context CNN written with lax.conv_general_dilated ('SAME' zero padding), independently of layers.conv3d."""
+  x = jnp.asarray(grid)[None]
+  for index in range(layers):
+    conv = params[f'conv_{index}']
+    x = jax.lax.conv_general_dilated(x, conv['kernel'], (1, 1, 1), 'SAME',
+                                     dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC')) + conv['bias']
+    if index < layers - 1:
+      x = jax.nn.relu(x)
+  return np.asarray(x[0])

@@ -1,11 +1,15 @@
 """GeometryMLP: layer widths of the original, xavier init, output ranges, and the forward pass by hand."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from nerfdet_jax import geometry
+from nerfdet_jax.models import gmlp as gmlp_lib
 from nerfdet_jax.models.gmlp import GeometryMLP
 from nerfdet_jax.rendering import positional_encoding
+from tests import helpers
 
 
 def _init(mlp, n=5, n_stats=70, seed=0):
@@ -138,3 +142,57 @@ def test_colour_modes():
   _, rgb = GeometryMLP(width=16, depth=2, pe_freqs=2, dir_freqs=1, color_width=8, color_mode='residual').apply(
       {'params': zero}, points, stats, directions)
   np.testing.assert_allclose(rgb, mean, rtol=1e-5)
+
+
+def test_context_cnn_starts_at_zero_and_matches_a_reference_convolution():
+  net = gmlp_lib.StatisticsContext(channels=4, layers=3)
+  grid = np.random.default_rng(0).uniform(size=(6, 5, 4, 7)).astype(np.float32)
+  params = net.init(jax.random.key(0), grid)['params']
+  assert sorted(params) == ['conv_0', 'conv_1', 'conv_2']
+  assert params['conv_0']['kernel'].shape == (3, 3, 3, 7, 4)
+  np.testing.assert_array_equal(np.asarray(net.apply({'params': params}, grid)), 0.0)
+  # Any parameters: the same as the reference, with and without a leading scene axis.
+  params = jax.tree.map(lambda x: 0.3 * jax.random.normal(jax.random.key(x.size), x.shape), params)
+  want = helpers.reference_context(params, grid, 3)
+  np.testing.assert_allclose(np.asarray(net.apply({'params': params}, grid)), want, rtol=1e-4, atol=1e-5)
+  batched = net.apply({'params': params}, np.stack([grid, grid]))
+  np.testing.assert_allclose(np.asarray(batched[1]), want, rtol=1e-4, atol=1e-5)
+
+
+def test_context_lattice_covers_the_detector_grid():
+  origin = jnp.asarray([0.3, -0.2, 0.5], jnp.float32)
+  n_voxels, size = (6, 4, 3), (0.2, 0.25, 0.3)
+  voxels = np.asarray(geometry.voxel_points(origin, n_voxels, size))
+  points, lower, spacing = gmlp_lib.context_lattice(origin, n_voxels, size, 1)
+  np.testing.assert_allclose(np.asarray(points), voxels, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(lower), voxels[0, 0, 0], atol=1e-6)
+  points, lower, spacing = gmlp_lib.context_lattice(origin, n_voxels, size, 2)
+  assert points.shape == (12, 8, 6, 3)
+  np.testing.assert_allclose(np.asarray(points)[::2, ::2, ::2], voxels, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(spacing), np.asarray(size) / 2, rtol=1e-6)
+  with pytest.raises(ValueError, match='context_subdivision'):
+    gmlp_lib.context_lattice(origin, n_voxels, size, 0)
+
+
+def test_with_context_appends_the_sampled_context():
+  """At the lattice points the field reads the context's values; half-way between two points their mean; the
+  wrapped function's other arguments pass through."""
+  context = np.random.default_rng(1).normal(size=(3, 4, 2, 5)).astype(np.float32)
+  lower, spacing = np.array([1.0, -1.0, 0.0], np.float32), np.array([0.5, 0.25, 0.2], np.float32)
+  seen = {}
+
+  def fn(points, stats, direction):
+    seen['stats'], seen['direction'] = stats, direction
+    return jnp.sum(stats, -1), None
+
+  wrapped = gmlp_lib.with_context(fn, jnp.asarray(context), jnp.asarray(lower), jnp.asarray(spacing))
+  index = np.array([[0, 0, 0], [2, 3, 1], [1, 2, 0]], np.float32)
+  between = np.array([[0.5, 1.0, 1.0]], np.float32)
+  points = np.concatenate([index, between]) * spacing + lower
+  stats = np.arange(8, dtype=np.float32).reshape(4, 2)
+  wrapped(jnp.asarray(points), jnp.asarray(stats), 'd')
+  got = np.asarray(seen['stats'])
+  assert seen['direction'] == 'd' and got.shape == (4, 7)
+  np.testing.assert_array_equal(got[:, :2], stats)
+  np.testing.assert_allclose(got[:3, 2:], context[tuple(index.astype(int).T)], rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(got[3, 2:], 0.5 * (context[0, 1, 1] + context[1, 1, 1]), rtol=1e-5, atol=1e-6)

@@ -461,3 +461,36 @@ def test_voxel_opacity_with_the_variance_contrast():
   assert widths == [2 * (3 + 2) + 1]
   with pytest.raises(ValueError, match='voxel grid'):
     lifting.voxel_opacity(seen_before, points, images, features, world2cam, intrinsics, stride, contrast_radius=1)
+
+
+def test_trilinear_sample_zeros_by_hand():
+  """A lattice of an affine function is reproduced exactly inside; corners outside count 0, so the value fades over
+  the last cell and is 0 a cell beyond; the gradient on the lattice is the trilinear weights."""
+  sizes = (4, 5, 3)
+  i, j, k = np.meshgrid(*[np.arange(n, dtype=np.float32) for n in sizes], indexing='ij')
+  grid = np.stack([1.0 + 2.0 * i - 0.5 * j + 3.0 * k, -i + k], axis=-1).astype(np.float32)
+  rng = np.random.default_rng(0)
+  coords = rng.uniform(0.0, 1.0, size=(50, 3)) * (np.asarray(sizes) - 1)
+  got = np.asarray(lifting.trilinear_sample_zeros(jnp.asarray(grid), jnp.asarray(coords, jnp.float32)))
+  want = np.stack([1.0 + 2.0 * coords[:, 0] - 0.5 * coords[:, 1] + 3.0 * coords[:, 2],
+                   -coords[:, 0] + coords[:, 2]], axis=-1)
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+  # Lattice points: exact values.
+  index = np.array([[0, 0, 0], [3, 4, 2], [1, 2, 1]], np.float32)
+  np.testing.assert_array_equal(
+      np.asarray(lifting.trilinear_sample_zeros(jnp.asarray(grid), jnp.asarray(index))),
+      grid[tuple(index.astype(int).T)])
+  # A quarter cell before the first plane keeps 3/4 of it; a cell beyond the lattice is 0 on any axis.
+  edge = np.array([[-0.25, 2.0, 1.0], [1.0, 4.5, 1.0], [-1.0, 2.0, 1.0], [1.0, 2.0, 3.0], [9.0, -7.0, 1.0]],
+                  np.float32)
+  got = np.asarray(lifting.trilinear_sample_zeros(jnp.asarray(grid), jnp.asarray(edge)))
+  np.testing.assert_allclose(got[0], 0.75 * grid[0, 2, 1], rtol=1e-6)
+  np.testing.assert_allclose(got[1], 0.5 * grid[1, 4, 1], rtol=1e-6)
+  np.testing.assert_array_equal(got[2:], 0.0)
+  # d(sum of one sample)/d(grid) = its eight trilinear weights (summing to 1 inside).
+  point = jnp.asarray([[1.25, 2.5, 0.75]], jnp.float32)
+  weights = jax.grad(lambda g: jnp.sum(lifting.trilinear_sample_zeros(g, point)[:, 0]))(jnp.asarray(grid))
+  weights = np.asarray(weights)[..., 0]
+  assert weights[1, 2, 0] == pytest.approx(0.75 * 0.5 * 0.25)
+  assert weights[2, 3, 1] == pytest.approx(0.25 * 0.5 * 0.75)
+  assert np.count_nonzero(weights) == 8 and weights.sum() == pytest.approx(1.0)

@@ -221,6 +221,67 @@ def test_model_alpha_is_voxel_opacity_recomputed_outside(root, variant):
   assert np.any(inside & seen)
 
 
+def test_context_volume_feeds_both_paths_and_learns_from_both_losses(root):
+  """nerf.context_channels > 0: the model's context is the CNN (written with lax.conv) on the statistics of the
+  voxel points and the share of the views that see them; the opacity is voxel_opacity of a G-MLP that reads, at
+  each voxel, that context's value; the rendered field is the same G-MLP with the same context
+  (`scene_field_fn`); the photometric loss trains every context layer, the detection loss too through the opacity,
+  and none when the opacity's gradient is stopped."""
+  config = _tiny(root, **{'nerf.context_channels': 4, 'nerf.opacity_grad_scale': 1.0})
+  n, m = config.nerf, config.model
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  params = dict(variables['params'])
+  # Any context (the last layer starts at zero, which would make the comparisons below vacuous).
+  params['context'] = jax.tree.map(lambda x: 0.2 * jax.random.normal(jax.random.key(x.size), x.shape),
+                                   params['context'])
+  batch = _batch(config, train=False)
+  outputs, state = jax.jit(lambda p, b: model.apply(
+      {'params': p, 'batch_stats': variables['batch_stats']}, b, train=False, render=False, return_fields=True,
+      capture_intermediates=lambda mdl, _: mdl.name == 'mapping'))(params, batch)
+  mapped = state['intermediates']['mapping']['__call__'][0][0]
+  images = batch['images'][0].astype(jnp.float32) / 255.0
+  points = geometry.voxel_points(batch['origin'][0], m.n_voxels, m.voxel_size)
+  scale = gmlp_lib.variance_scales(n)
+  stats, n_views = lifting.view_statistics(jnp.reshape(points, (-1, 3)), images, mapped, batch['world2cam'][0],
+                                           batch['intrinsics'][0], m.feature_stride, variance_scale=scale)
+  grid = np.concatenate([np.asarray(stats), np.asarray(n_views)[:, None] / images.shape[0]], -1)
+  context = helpers.reference_context(params['context'], grid.reshape(points.shape[:3] + (-1,)), n.context_layers)
+  assert np.abs(context).max() > 0.1
+  fields = outputs['fields']
+  np.testing.assert_allclose(np.asarray(fields['context'][0]), context, rtol=1e-3, atol=1e-4)
+  flat_context = jnp.asarray(context.reshape(-1, n.context_channels))
+  mlp = gmlp_lib.from_config(n)
+  density = lambda p, s: gmlp_lib.density_fn(mlp, params['gmlp'], p, jnp.concatenate([s, flat_context], -1))
+  spacing = float(np.mean(m.voxel_size)) if n.alpha_spacing else None
+  alpha, _ = lifting.voxel_opacity(density, points, images, mapped, batch['world2cam'][0], batch['intrinsics'][0],
+                                   m.feature_stride, variance_scale=scale, spacing=spacing)
+  np.testing.assert_allclose(np.asarray(outputs['alpha'][0]), np.asarray(alpha), rtol=1e-3, atol=1e-4)
+  # The rendered field at the voxel points: the G-MLP on [statistics, context] along any direction.
+  sigma, _ = gmlp_lib.scene_field_fn(n, fields)(jnp.reshape(points, (-1, 3)), stats, jnp.asarray([0.0, 0.0, 1.0]))
+  want = gmlp_lib.field_fn(mlp, params['gmlp'], jnp.reshape(points, (-1, 3)),
+                           jnp.concatenate([stats, flat_context], -1), jnp.asarray([0.0, 0.0, 1.0]))[0]
+  np.testing.assert_allclose(np.asarray(sigma), np.asarray(want), rtol=1e-3, atol=1e-5)
+
+  train_batch = _batch(config)
+  key = jax.random.key(5, impl=config.rng_impl)
+  stopped = _tiny(root, **{'nerf.context_channels': 4, 'nerf.opacity_grad_scale': 0.0})
+
+  def loss(p, names, cfg):
+    out, _ = train_lib.create_model(cfg).apply({'params': p, 'batch_stats': variables['batch_stats']},
+                                               train_batch, train=True, rngs={'nerf': key}, mutable=['batch_stats'])
+    terms = objective.compute_losses(out, train_batch, cfg)
+    return sum(terms[name] for name in names)
+
+  detection = ('cls', 'centerness', 'bbox')
+  grads = jax.jit(lambda p: [jax.grad(loss)(p, names, cfg)['context'] for names, cfg in (
+      (('photometric',), config), (detection, config), (detection, stopped))])(params)
+  for layer in params['context']:
+    assert _abs_sum(grads[0][layer]) > 0, f'the photometric loss does not reach context/{layer}'
+    assert _abs_sum(grads[1][layer]) > 0, f'the detection loss does not reach context/{layer} (through the opacity)'
+  assert _abs_sum(grads[2]) == 0
+
+
 def test_nerf_targets_come_from_the_held_out_views(root):
   config = _tiny(root)
   model = train_lib.create_model(config)

@@ -5,7 +5,8 @@
 
 No backbone: the "features" are the source images average-pooled to the feature stride (3 channels), so the
 G-MLP sees [mean RGB, mean pooled RGB, exp(-k var) of both] and the PE of the point. The field (GeometryMLP with
-config.nerf's width, encodings, density activation / bias and colour mode) is trained with Adam (config.optim.lr)
+config.nerf's width, encodings, density activation / bias and colour mode, and with config.nerf.context_channels
+> 0 the context CNN over the same statistics on the lattice of config.model's grid) is trained with Adam (config.optim.lr)
 on the photometric loss (config.nerf.photometric_loss) of config.nerf.n_rays rays per training scene drawn as the
 training pipeline draws them, and every 100 steps renders the held-out view of the first --scenes evaluation scenes
 (all their sources) and prints one JSON line: training loss, PSNR, SSIM, depth RMSE and delta < 1.25 (over all the
@@ -58,13 +59,30 @@ def main(argv):
   with config.unlocked():
     config.runtime.worker_count = 0
   n, stride = config.nerf, int(config.model.feature_stride)
+  m = config.model
   mlp = gmlp_lib.from_config(n)
   # The probe's 'features' are the pooled RGB (3 channels).
-  params = gmlp_lib.init_params(mlp, jax.random.key(_SEED.value), lifting.statistics_width(3, n.contrast_radius),
-                                True)
+  init_key, context_key = jax.random.split(jax.random.key(_SEED.value))
+  width = lifting.statistics_width(3, n.contrast_radius) + max(n.context_channels, 0)
+  params = {'gmlp': gmlp_lib.init_params(mlp, init_key, width, True)}
+  context_net = gmlp_lib.context_from_config(n) if n.context_channels > 0 else None
+  if context_net is not None:
+    lattice_shape = tuple(v * n.context_subdivision for v in m.n_voxels)
+    params['context'] = context_net.init(
+        context_key, jnp.zeros(lattice_shape + (gmlp_lib.context_input_width(3),), jnp.float32))['params']
   tx = optax.adam(config.optim.lr)
   opt_state = tx.init(params)
-  field = lambda p: functools.partial(gmlp_lib.field_fn, mlp, p)
+
+  def field(p, batch, images):
+    """The field of one scene: the G-MLP and, with config.nerf.context_channels > 0, the scene's context."""
+    fn = functools.partial(gmlp_lib.field_fn, mlp, p['gmlp'])
+    if context_net is None:
+      return fn
+    points, lower, spacing = gmlp_lib.context_lattice(batch['origin'], m.n_voxels, m.voxel_size,
+                                                      n.context_subdivision)
+    grid = gmlp_lib.context_inputs(points, images, pooled(images, stride), batch['world2cam'],
+                                   batch['intrinsics'], stride, gmlp_lib.variance_scales(n))
+    return gmlp_lib.with_context(fn, context_net.apply({'params': p['context']}, grid), lower, spacing)
   fine = lambda key, rays: (jnp.sort(jax.random.uniform(key, (rays, n.n_importance)), axis=-1)
                             if n.n_importance > 0 else None)
 
@@ -77,7 +95,7 @@ def main(argv):
     t = rendering.stratified_samples(sample_key, n.n_samples, n.near, n.far, batch_shape=(n.n_rays,))
 
     def loss_fn(p):
-      out = rendering.render_rays(field(p), rays['origins'], rays['directions'], t, images,
+      out = rendering.render_rays(field(p, batch, images), rays['origins'], rays['directions'], t, images,
                                   pooled(images, stride), batch['world2cam'], batch['intrinsics'], stride,
                                   n.min_views, n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
                                   spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays),
@@ -93,7 +111,7 @@ def main(argv):
   def render(params, batch):
     images = batch['images'].astype(jnp.float32) / 255.0
     return rendering.render_image(
-        field(params), batch['target_intrinsics'][0], batch['target_world2cam'][0], config.data.image_size,
+        field(params, batch, images), batch['target_intrinsics'][0], batch['target_world2cam'][0], config.data.image_size,
         n.near, n.far, n.n_samples, images, pooled(images, stride), batch['world2cam'], batch['intrinsics'],
         stride, n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),

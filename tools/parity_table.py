@@ -11,7 +11,6 @@ voxels / rays that differ. The rays are rendered with the fixture's directions (
 so `ray_pixel_offset` is not part of the table (the test checks the directions themselves).
 """
 
-import functools
 import os
 import sys
 import tempfile
@@ -33,7 +32,7 @@ from tests import test_convert
 def _rays(config, fields, data):
   """The fixture's rays rendered from the model's fields (as eval.py --nvs renders them)."""
   n = config.nerf
-  field_fn = functools.partial(gmlp_lib.field_fn, gmlp_lib.from_config(n), fields['gmlp'])
+  field_fn = gmlp_lib.scene_field_fn(n, fields)
   t = rendering.stratified_samples(None, n.n_samples, n.near, n.far)
   return rendering.render_rays(field_fn, jnp.asarray(data['ray_origins']), jnp.asarray(data['ray_directions']), t,
                                fields['images'][0], fields['features'][0], fields['world2cam'][0],

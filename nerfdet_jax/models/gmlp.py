@@ -4,8 +4,13 @@
 `density_fn(module, params, ...)` apply a parameter tree as pure functions, which is how the model evaluates it
 inside `jax.vmap` / `lax.map` (lifting, ray rendering) and how code outside the model renders with a checkpoint's
 `params['gmlp']`.
+
+`StatisticsContext` (config.nerf.context_channels > 0; the original has none) gives the density a spatial
+context: a small 3D CNN over the view statistics of a lattice around the scene, whose output `with_context`
+samples trilinearly at every point the field is evaluated at and appends to the point's own statistics.
 """
 
+import functools
 from typing import Any
 
 import flax.linen as nn
@@ -14,6 +19,9 @@ import jax.numpy as jnp
 import ml_collections
 
 from nerfdet_jax import errors
+from nerfdet_jax import geometry
+from nerfdet_jax import lifting
+from nerfdet_jax.models import layers
 from nerfdet_jax.rendering import positional_encoding
 
 Array = jnp.ndarray
@@ -146,3 +154,89 @@ def field_fn(module: GeometryMLP, params: Any, points: Array, stats: Array,
 def density_fn(module: GeometryMLP, params: Any, points: Array, stats: Array) -> Array:
   """sigma [N] at points [N, 3] with statistics [N, F] (the colour layers are not evaluated)."""
   return module.apply({'params': params}, points, stats, None)[0]
+
+
+class StatisticsContext(nn.Module):
+  """A context volume from the view statistics of a lattice: `layers` 3x3x3 convolutions (ReLU between them).
+
+  Input [X, Y, Z, F]: `lifting.view_statistics` at the lattice points and the share of the source views that
+  observe each point; output [X, Y, Z, channels]. The last convolution starts at zero (kernel and bias), so a
+  model with the context starts as the per-point field it extends (its first layer aside, which reads more
+  inputs) and the context grows from the gradient of the field's losses.
+  """
+  channels: int = 16       # context channels appended to the G-MLP input
+  layers: int = 3          # 3x3x3 convolutions: a receptive field of 2 layers + 1 lattice points per axis
+  conv_impl: str = 'auto'  # `layers.conv3d` implementation
+
+  @nn.compact
+  def __call__(self, grid: Array) -> Array:
+    """grid: [X, Y, Z, F] or [S, X, Y, Z, F] (`context_inputs`) -> [(S,) X, Y, Z, channels]."""
+    if self.layers < 1:
+      raise errors.ConfigError(f'config.nerf.context_layers must be >= 1, got {self.layers}.')
+    x = (grid if grid.ndim == 5 else grid[None]).astype(jnp.float32)
+    for index in range(self.layers):
+      last = index == self.layers - 1
+      init = nn.initializers.zeros if last else nn.initializers.variance_scaling(2.0, 'fan_in', 'truncated_normal')
+      x = layers.Conv3D(self.channels, 3, use_bias=True, impl=self.conv_impl, kernel_init=init,
+                        bias_init=nn.initializers.zeros, name=f'conv_{index}')(x)
+      if not last:
+        x = nn.relu(x)
+    return x if grid.ndim == 5 else x[0]
+
+
+def context_lattice(origin: Array, n_voxels, voxel_size, subdivision: int) -> tuple[Array, Array, Array]:
+  """The lattice of the context volume: the detector's voxel grid (`geometry.voxel_points`) with `subdivision`
+  points per voxel edge along each axis, over the same extent.
+
+  Returns:
+    points [X s, Y s, Z s, 3] world metres, lower [3] (the lattice point (0, 0, 0)), spacing [3] metres.
+  """
+  if subdivision < 1:
+    raise errors.ConfigError(f'config.nerf.context_subdivision must be >= 1, got {subdivision}.')
+  counts = tuple(int(v) * subdivision for v in n_voxels)
+  spacing = tuple(float(v) / subdivision for v in voxel_size)
+  points = geometry.voxel_points(origin, counts, spacing)
+  return points, points[0, 0, 0], jnp.asarray(spacing, jnp.float32)
+
+
+def context_inputs(points: Array, images: Array, features: Array, world2cam: Array, intrinsics: Array,
+                   feature_stride: float, variance_scale, remat: bool = True) -> Array:
+  """The context CNN's input of one scene, [X, Y, Z, F + 1]: `lifting.view_statistics` at the lattice `points`
+  [X, Y, Z, 3] (the other arguments as there) and the share of the source views that observe each point."""
+  flat = jnp.reshape(points, (-1, 3))
+  stats, n_views = lifting.view_statistics(flat, images, features, world2cam, intrinsics, feature_stride,
+                                           variance_scale=variance_scale, remat=remat)
+  grid = jnp.concatenate([stats, (n_views / images.shape[0])[:, None]], axis=-1)
+  return jnp.reshape(grid, points.shape[:-1] + (grid.shape[-1],))
+
+
+def with_context(fn, context: Array, lower: Array, spacing: Array):
+  """`fn(points, stats, *rest)` (a `field_fn` or `density_fn` partial) with the context volume [X, Y, Z, C],
+  sampled trilinearly at the points (0 outside the lattice whose point (0, 0, 0) is `lower` and whose spacing is
+  `spacing`), appended to the statistics."""
+  def wrapped(points, stats, *rest):
+    flat = jnp.reshape(points, (-1, 3)).astype(jnp.float32)
+    sampled = lifting.trilinear_sample_zeros(context, (flat - lower) / spacing)
+    sampled = jnp.reshape(sampled, points.shape[:-1] + (context.shape[-1],))
+    return fn(points, jnp.concatenate([stats.astype(jnp.float32), sampled], axis=-1), *rest)
+  return wrapped
+
+
+def context_from_config(nerf: ml_collections.ConfigDict, conv_impl: str = 'auto', **kwargs) -> StatisticsContext:
+  """The `StatisticsContext` of `config.nerf` (context_channels, context_layers)."""
+  return StatisticsContext(channels=nerf.context_channels, layers=nerf.context_layers, conv_impl=conv_impl,
+                           **kwargs)
+
+
+def context_input_width(feature_channels: int) -> int:
+  """Channels of the context CNN's input: the view statistics and the observed share of the views."""
+  return lifting.statistics_width(feature_channels) + 1
+
+
+def scene_field_fn(nerf: ml_collections.ConfigDict, fields: dict[str, Any], scene: int = 0):
+  """The field of scene `scene` of a model's `return_fields` output: `field_fn` over its G-MLP parameters, with
+  the scene's context volume when the model has one (config.nerf.context_channels > 0)."""
+  fn = functools.partial(field_fn, from_config(nerf), fields['gmlp'])
+  if 'context' in fields:
+    fn = with_context(fn, fields['context'][scene], fields['context_lower'][scene], fields['context_spacing'])
+  return fn

@@ -108,9 +108,11 @@ def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
 
 
 def stats_dim(config: ml_collections.ConfigDict) -> int:
-  """Width of the per-point view statistics: [rgb mean, feature mean, rgb exp(-var), feature exp(-var)] and, with
-  `nerf.contrast_radius` > 0, the variance contrast."""
-  return lifting.statistics_width(config.nerf.feature_channels, config.nerf.contrast_radius)
+  """Width of the G-MLP's per-point input besides the encoding: the view statistics [rgb mean, feature mean, rgb
+  exp(-var), feature exp(-var)], with `nerf.contrast_radius` > 0 the variance contrast, and with
+  `nerf.context_channels` > 0 the context volume's channels."""
+  return (lifting.statistics_width(config.nerf.feature_channels, config.nerf.contrast_radius)
+          + max(int(config.nerf.context_channels), 0))
 
 
 class NeRFDet(nn.Module):
@@ -130,9 +132,12 @@ class NeRFDet(nn.Module):
       train: training mode (3D-neck BatchNorm batch statistics; random rays and stratified samples).
       render: run the NeRF branch; defaults to `train and config.nerf.enabled`. Needs the 'nerf' rng when train.
       return_fields: also return 'fields': the G-MLP's parameter tree 'gmlp' (apply it with
-        `models.gmlp.field_fn(models.gmlp.from_config(config.nerf), fields['gmlp'], ...)`) and the source views
-        it reads (images in [0, 1], mapped features, world2cam, intrinsics; leading scene axis), for rendering
-        whole images (novel_views, eval.py --nvs).
+        `models.gmlp.field_fn(models.gmlp.from_config(config.nerf), fields['gmlp'], ...)`, or
+        `models.gmlp.scene_field_fn(config.nerf, fields, s)`, which adds scene s's context), the source views
+        it reads (images in [0, 1], mapped features, world2cam, intrinsics; leading scene axis) and, with
+        config.nerf.context_channels > 0, 'context' [S, X', Y', Z', C], 'context_lower' [S, 3] and
+        'context_spacing' [3] (`models.gmlp.with_context`), for rendering whole images (novel_views, eval.py
+        --nvs).
 
     Returns:
       dict with 'cls' / 'ctr' / 'reg': lists over the 3 levels of [S, X_l, Y_l, Z_l, K] / [...] / [..., 6]
@@ -175,6 +180,10 @@ class NeRFDet(nn.Module):
 
     outputs: dict[str, Any] = {'count': count}
     field_fn = density_fn = None
+    # Per-scene (context volume, its lattice's lower corner) with config.nerf.context_channels > 0, else ():
+    # vmapped beside each scene's views, and `in_context` appends the context to the G-MLP's statistics.
+    scene_context, context_spacing = (), None
+    in_context = lambda fn, ctx: gmlp_lib.with_context(fn, *ctx, context_spacing) if ctx else fn
     if self.uses_gmlp():
       if n.contrast_radius > 0 and (original.voxel_statistics or original.ray_statistics):
         raise errors.ConfigError(
@@ -198,6 +207,18 @@ class NeRFDet(nn.Module):
       gmlp = gmlp_lib.from_config(n)
       density_fn = functools.partial(gmlp_lib.density_fn, gmlp, gmlp_params)
       field_fn = functools.partial(gmlp_lib.field_fn, gmlp, gmlp_params)
+      if n.context_channels > 0:
+        # The density's spatial context: a 3D CNN over the statistics of a lattice over the detector's grid; both
+        # paths (opacity, rays) sample it at their points, per scene (`scene_context`).
+        context_module = gmlp_lib.context_from_config(n, m.conv3d_impl, name='context')
+        lattice, lower, spacing = jax.vmap(lambda o: gmlp_lib.context_lattice(
+            o, m.n_voxels, m.voxel_size, n.context_subdivision))(batch['origin'])
+        grids = jax.vmap(lambda p, im, f, w, k: gmlp_lib.context_inputs(
+            p, im, f, w, k, stride, gmlp_lib.variance_scales(n), remat=m.lift_remat))(
+                lattice, rgb01, mapped, world2cam, intrinsics)
+        context = context_module(grids)
+        scene_context = (context, lower)
+        context_spacing = spacing[0]
 
     if m.use_opacity:
       voxel_spacing = float(sum(m.voxel_size) / len(m.voxel_size)) if n.alpha_spacing else None
@@ -208,18 +229,19 @@ class NeRFDet(nn.Module):
         bias = mapping.variables['params']['bias']
         unpadded = lambda x, s: x[:, :hw[0] // s, :hw[1] // s]
 
-        def opacity(p, im, f, w, k):
+        def opacity(p, im, f, w, k, ctx):
           flat = jnp.reshape(p, (-1, 3))
           stats, _ = lifting.original_voxel_statistics(flat, unpadded(im, 1), unpadded(f, stride), bias, w, k,
                                                        stride, remat=m.lift_remat)
-          sigma = density_fn(flat, stats) * (1.0 if voxel_spacing is None else voxel_spacing)
+          sigma = in_context(density_fn, ctx)(flat, stats) * (1.0 if voxel_spacing is None else voxel_spacing)
           return jnp.reshape(-jnp.expm1(-sigma), p.shape[:-1])
       else:
-        opacity = lambda p, im, f, w, k: lifting.voxel_opacity(density_fn, p, im, f, w, k, stride,
-                                                               variance_scale=gmlp_lib.variance_scales(n),
-                                                               spacing=voxel_spacing,
-                                                               contrast_radius=n.contrast_radius)[0]
-      alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics)
+        opacity = lambda p, im, f, w, k, ctx: lifting.voxel_opacity(in_context(density_fn, ctx), p, im, f, w, k,
+                                                                    stride,
+                                                                    variance_scale=gmlp_lib.variance_scales(n),
+                                                                    spacing=voxel_spacing,
+                                                                    contrast_radius=n.contrast_radius)[0]
+      alpha = jax.vmap(opacity)(points, rgb01, mapped, world2cam, intrinsics, scene_context)
       outputs['alpha'] = alpha
       # The detection loss's gradient reaches the G-MLP through alpha scaled (0: not at all).
       alpha = scaled_gradient(alpha, n.opacity_grad_scale)
@@ -256,6 +278,9 @@ class NeRFDet(nn.Module):
         raise errors.ConfigError('return_fields needs the NeRF branch (config.nerf.enabled=True).')
       outputs['fields'] = dict(gmlp=gmlp_params, images=rgb01, features=ray_mapped, world2cam=world2cam,
                                intrinsics=intrinsics)
+      if scene_context:
+        outputs['fields'].update(context=scene_context[0], context_lower=scene_context[1],
+                                 context_spacing=context_spacing)
 
     # ---- NeRF branch: rays from the held-out target views, samples lifted from the sources, G-MLP, render.
     if render:
@@ -263,10 +288,11 @@ class NeRFDet(nn.Module):
         raise errors.ConfigError('The NeRF branch is off (config.nerf.enabled=False): nothing to render.')
       rng = self.make_rng('nerf') if train else None
       outputs['nerf'] = self._render_targets(rng, batch, field_fn, rgb01, ray_mapped, world2cam, intrinsics,
-                                             train)
+                                             train, scene_context, in_context)
     return outputs
 
-  def _render_targets(self, rng, batch, field_fn, rgb01, mapped, world2cam, intrinsics, train):
+  def _render_targets(self, rng, batch, field_fn, rgb01, mapped, world2cam, intrinsics, train, scene_context,
+                      in_context):
     n = self.config.nerf
     stride = self.config.model.feature_stride
     num_scenes = rgb01.shape[0]
@@ -277,7 +303,7 @@ class NeRFDet(nn.Module):
     else:
       keys = jax.random.split(rng, num_scenes)
 
-    def one_scene(key, t_images, t_intr, t_w2c, t_depth, images, feats, w2c, intr):
+    def one_scene(key, t_images, t_intr, t_w2c, t_depth, images, feats, w2c, intr, ctx):
       ray_key, sample_key = jax.random.split(key)
       # With depth supervision only pixels with depth are drawn; otherwise the depth (0 where unknown) is read
       # at the drawn pixels for the logs.
@@ -299,7 +325,7 @@ class NeRFDet(nn.Module):
         t = rendering.stratified_samples(None, n.n_samples, n.near, n.far)
         if n.n_importance > 0:
           fine_u = rendering.importance_grid(n.n_importance)
-      out = rendering.render_rays(field_fn, rays['origins'], rays['directions'], t, images, feats, w2c, intr,
+      out = rendering.render_rays(in_context(field_fn, ctx), rays['origins'], rays['directions'], t, images, feats, w2c, intr,
                                   stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples,
                                   variance_scale=gmlp_lib.variance_scales(n), spacing=n.alpha_spacing, fine_u=fine_u,
                                   original_hw=options['original_hw'],
@@ -318,4 +344,4 @@ class NeRFDet(nn.Module):
     return jax.vmap(one_scene)(
         keys, batch['target_images'], batch['target_intrinsics'].astype(jnp.float32),
         batch['target_world2cam'].astype(jnp.float32), batch['target_depth'].astype(jnp.float32),
-        rgb01, mapped, world2cam, intrinsics)
+        rgb01, mapped, world2cam, intrinsics, scene_context)
