@@ -153,7 +153,8 @@ def base_config() -> ml_collections.ConfigDict:
                                         # statistics of a lattice over the detector's grid, sampled trilinearly
                                         # at every field point and appended to its statistics
                                         # (`models.gmlp.StatisticsContext`; original: 0, a per-point field)
-  n.context_layers = 3                  # 3x3x3 convolutions of the context CNN (receptive field 2 layers + 1)
+  n.context_layers = 3                  # 3x3x3 convolutions of the context CNN (receptive field 2 x layers + 1
+                                        # lattice points per axis)
   n.context_subdivision = 1             # lattice points per detector voxel edge (1: the detector's grid)
   n.alpha_spacing = False               # alpha = 1 - exp(-sigma delta), delta the samples' spacing in metres on
                                         # rays and the mean voxel edge at voxels (original: False, delta = 1)
@@ -191,6 +192,8 @@ def base_config() -> ml_collections.ConfigDict:
   o.lr = 2e-4
   o.weight_decay = 1e-4
   o.backbone_lr_mult = 0.1
+  o.nerf_lr_mult = 1.0                  # learning rate x this for the NeRF branch's own parameters (G-MLP,
+                                        # mapping, context; train_lib.NERF_PARAMS; original: 1, the same lr)
   o.b1 = 0.9
   o.b2 = 0.999
   o.eps = 1e-8
@@ -273,7 +276,7 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
     n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
     n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
-    n.contrast_radius, n.photometric_loss = 0, 'l2'
+    n.contrast_radius, n.photometric_loss, n.context_channels = 0, 'l2', 0
     c.model.opacity_floor = 0.0
   elif variant == 'original':
     # The original's computation throughout (the released checkpoints' model), its NeRF branch included.

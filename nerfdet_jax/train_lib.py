@@ -83,20 +83,31 @@ def lr_schedule(config: ml_collections.ConfigDict, steps_per_epoch: int) -> opta
   return schedule
 
 
+# The NeRF branch's own parameters (the shared G-MLP, the feature mapping, the density's context CNN): their
+# learning rate is optim.lr x optim.nerf_lr_mult.
+NERF_PARAMS = ('gmlp', 'mapping', 'context')
+
+
 def param_labels(params: Any, config: ml_collections.ConfigDict) -> Any:
-  """'frozen' (by default: the stem, layer1 and every backbone BatchNorm), 'backbone' (lr x backbone_lr_mult) or
-  'default'."""
+  """'frozen' (by default: the stem, layer1 and every backbone BatchNorm), 'backbone' (lr x backbone_lr_mult),
+  'nerf' (`NERF_PARAMS`, lr x nerf_lr_mult, only when that is not 1: the optimiser state of a run without it keeps
+  its layout) or 'default'."""
   b = config.model.backbone
   frozen = resnet.frozen_param_mask(params['backbone'], b.frozen_stages, b.norm_eval)
   labels = jax.tree.map(lambda _: 'default', params)
   labels = dict(labels)
   labels['backbone'] = jax.tree.map(lambda f: 'frozen' if f else 'backbone', frozen)
+  if config.optim.nerf_lr_mult != 1.0:
+    for name in NERF_PARAMS:
+      if name in labels:
+        labels[name] = jax.tree.map(lambda _: 'nerf', labels[name])
   return labels
 
 
 def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epoch: int
                    ) -> optax.GradientTransformation:
-  """AdamW (decoupled decay on every trained parameter, as torch's AdamW), backbone lr x0.1, frozen parameters
+  """AdamW (decoupled decay on every trained parameter, as torch's AdamW), backbone lr x0.1 (backbone_lr_mult), the
+  NeRF branch's lr x nerf_lr_mult, frozen parameters
   neither updated nor counted in the gradient norm, global-norm clipping, step decay."""
   o = config.optim
   schedule = lr_schedule(config, steps_per_epoch)
@@ -111,7 +122,8 @@ def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epo
       optax.masked(optax.set_to_zero(), frozen),  # before clipping: frozen grads are not in the norm
       optax.clip_by_global_norm(o.grad_clip_norm),
       optax.multi_transform({'default': adamw(1.0), 'backbone': adamw(o.backbone_lr_mult),
-                             'frozen': optax.set_to_zero()}, labels))
+                             'frozen': optax.set_to_zero(),
+                             **({'nerf': adamw(o.nerf_lr_mult)} if o.nerf_lr_mult != 1.0 else {})}, labels))
 
 
 # ----------------------------------------------------------------------------------------------- state

@@ -242,3 +242,25 @@ def test_oriented_rooms_train_and_evaluate_end_to_end(tmp_path):
   predictions = json.load(open(tmp_path / 'run' / 'eval' / '2' / 'predictions.json'))
   boxes = [np.asarray(p['boxes']) for p in predictions]
   assert len(boxes) == 2 and all(b.ndim == 2 and b.shape[1] == 7 and len(b) for b in boxes)
+
+
+@pytest.mark.parametrize('mult', [1.0, 3.0])
+def test_nerf_lr_mult_scales_the_nerf_branch_first_step(base, mult):
+  """Adam's first step moves every parameter by lr x its group's multiplier (gradients of ones: the clipping scales
+  them all alike, which the first step does not see): the NeRF branch's parameters (G-MLP, mapping, context) by
+  lr x nerf_lr_mult, the other trained ones by lr or lr x backbone_lr_mult; with the multiplier at 1 the labels,
+  hence the optimiser state's layout, are those of a run without it."""
+  config = tiny_config(base, {'optim.nerf_lr_mult': mult, 'nerf.context_channels': 4})
+  abstract = train_lib.init_variables(config, train_lib.create_model(config), abstract=True)['params']
+  params = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), abstract)
+  tx = train_lib.make_optimizer(config, params, steps_per_epoch=10)
+  updates, _ = tx.update(jax.tree.map(jnp.ones_like, params), tx.init(params), params)
+  labels = train_lib.param_labels(params, config)
+  lr, o = float(train_lib.lr_schedule(config, 10)(0)), config.optim
+  want = {'default': lr, 'backbone': lr * o.backbone_lr_mult, 'nerf': lr * mult, 'frozen': 0.0}
+  flat_labels = jax.tree.leaves(labels)
+  for name in ('gmlp', 'mapping', 'context'):
+    assert set(jax.tree.leaves(labels[name])) == {'nerf' if mult != 1.0 else 'default'}, name
+  assert 'nerf' not in set(jax.tree.leaves({k: v for k, v in labels.items() if k not in train_lib.NERF_PARAMS}))
+  for label, update in zip(flat_labels, jax.tree.leaves(updates)):
+    np.testing.assert_allclose(np.asarray(update), -want[label], rtol=1e-5, atol=1e-12)

@@ -10,6 +10,7 @@ import numpy as np
 import optax
 import pytest
 
+from nerfdet_jax import config_defaults
 from nerfdet_jax import config_utils
 from nerfdet_jax import eval_lib
 from nerfdet_jax import novel_views
@@ -475,6 +476,12 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   assert learns.model.opacity_floor == default.model.opacity_floor == 0.5
   assert _tiny(root, 'nerf_original').model.opacity_floor == 0.0
   assert config_utils.load_config('configs/scannet.py').model.opacity_floor == 0.0
+  # The density's spatial context is off in every shipped config, and `nerf_original` turns it off.
+  with_context = _tiny(root, **{'nerf.context_channels': 8})
+  with with_context.unlocked():
+    config_defaults.apply_common_variant(with_context, 'nerf_original')
+  assert with_context.nerf.context_channels == 0
+  assert default.nerf.context_channels == scannet.context_channels == 0
 
 
 def _with_neck_input(model):

@@ -161,11 +161,11 @@ class StatisticsContext(nn.Module):
 
   Input [X, Y, Z, F]: `lifting.view_statistics` at the lattice points and the share of the source views that
   observe each point; output [X, Y, Z, channels]. The last convolution starts at zero (kernel and bias), so a
-  model with the context starts as the per-point field it extends (its first layer aside, which reads more
-  inputs) and the context grows from the gradient of the field's losses.
+  model with the context starts as the per-point field it extends (but for the G-MLP's first layer, whose
+  initial kernel is drawn for its C more inputs) and the context grows from the gradient of the field's losses.
   """
   channels: int = 16       # context channels appended to the G-MLP input
-  layers: int = 3          # 3x3x3 convolutions: a receptive field of 2 layers + 1 lattice points per axis
+  layers: int = 3          # 3x3x3 convolutions: a receptive field of 2 * layers + 1 lattice points per axis
   conv_impl: str = 'auto'  # `layers.conv3d` implementation
 
   @nn.compact
