@@ -202,7 +202,7 @@ def read_config_dict(workdir: str) -> dict | None:
 def migrate_config_dict(saved: dict, source: str = 'the saved config') -> dict:
   """A config dict saved by an older version in today's layout: the runtime fields moved from `train` / `data` to
   `runtime`; `head.n_classes` dropped (the class count is len(data.class_names)) after checking it agrees; the
-  eval / model / nerf / runtime fields added since filled with their `base_config` values (`with_defaults`), so
+  eval / model / nerf / optim / runtime fields added since filled with their `base_config` values (`with_defaults`), so
   that a config given for such a run compares with what the run computed, not with '<missing>'."""
   saved = json.loads(json.dumps(saved))        # a deep copy
   for old, new in _MOVED_FIELDS.items():
@@ -251,13 +251,13 @@ def check_same_model(saved: dict | None, config: ml_collections.ConfigDict, wher
 
 
 # Sections whose fields a run saved before they existed gets from `base_config` (the original's values, which is
-# what those runs computed: every later model / NeRF field defaults to the original's behaviour; runtime fields
-# change nothing a run computes).
-_BACKFILLED_SECTIONS = ('eval', 'model', 'nerf', 'runtime')
+# what those runs computed: every later model / NeRF / optimiser field defaults to the original's behaviour;
+# runtime fields change nothing a run computes).
+_BACKFILLED_SECTIONS = ('eval', 'model', 'nerf', 'optim', 'runtime')
 
 
 def _missing_fields(config: ml_collections.ConfigDict | dict) -> list[tuple[str, str, Any]]:
-  """(section, field, base_config value) of each config.eval / model / nerf / runtime field that `config` (a
+  """(section, field, base_config value) of each config.eval / model / nerf / optim / runtime field that `config` (a
   ConfigDict or a saved dict) lacks: a run saved before the field existed."""
   defaults = config_defaults.base_config()
   return [(section, key, defaults[section][key]) for section in _BACKFILLED_SECTIONS for key in defaults[section]
@@ -265,8 +265,8 @@ def _missing_fields(config: ml_collections.ConfigDict | dict) -> list[tuple[str,
 
 
 def with_defaults(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """`config` with any config.eval / model / nerf / runtime field it lacks (a run saved before the field existed) set to
-  its `base_config` value."""
+  """`config` with any config.eval / model / nerf / optim / runtime field it lacks (a run saved before the field
+  existed) set to its `base_config` value."""
   missing = _missing_fields(config)
   if not missing:
     return config

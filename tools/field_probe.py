@@ -6,14 +6,13 @@
 No backbone: the "features" are the source images average-pooled to the feature stride (3 channels), so the
 G-MLP sees [mean RGB, mean pooled RGB, exp(-k var) of both] and the PE of the point. The field (GeometryMLP with
 config.nerf's width, encodings, density activation / bias and colour mode, and with config.nerf.context_channels
-> 0 the context CNN over the same statistics on the lattice of config.model's grid) is trained with Adam (config.optim.lr)
-on the photometric loss (config.nerf.photometric_loss) of config.nerf.n_rays rays per training scene drawn as the
-training pipeline draws them, and every 100 steps renders the held-out view of the first --scenes evaluation scenes
-(all their sources) and prints one JSON line: training loss, PSNR, SSIM, depth RMSE and delta < 1.25 (over all the
-pixels with depth, and apart on the foreground and the rest, `metrics.foreground_pixels`, with the foreground's
-share of the pixels with depth). It separates
-what the field's parametrisation can learn from the whole model's dynamics (backbone, detector): the README's "What
-the NeRF branch learns" quotes it.
+> 0 the context CNN over the same statistics on the lattice of config.model's grid) is trained with Adam
+(config.optim.lr) on the photometric loss (config.nerf.photometric_loss) of config.nerf.n_rays rays per training
+scene drawn as the training pipeline draws them, and every 100 steps renders the held-out view of the first
+--scenes evaluation scenes (all their sources) and prints one JSON line: training loss, PSNR, SSIM, depth RMSE and
+delta < 1.25 (over all the pixels with depth, and apart on the foreground and the rest, `metrics.foreground_pixels`,
+with the foreground's share of the pixels with depth). It separates what the field's parametrisation can learn
+from the whole model's dynamics (backbone, detector): the README's "What the NeRF branch learns" quotes it.
 """
 
 import functools
@@ -111,7 +110,8 @@ def main(argv):
   def render(params, batch):
     images = batch['images'].astype(jnp.float32) / 255.0
     return rendering.render_image(
-        field(params, batch, images), batch['target_intrinsics'][0], batch['target_world2cam'][0], config.data.image_size,
+        field(params, batch, images), batch['target_intrinsics'][0], batch['target_world2cam'][0],
+        config.data.image_size,
         n.near, n.far, n.n_samples, images, pooled(images, stride), batch['world2cam'], batch['intrinsics'],
         stride, n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),

@@ -325,8 +325,8 @@ class NeRFDet(nn.Module):
         t = rendering.stratified_samples(None, n.n_samples, n.near, n.far)
         if n.n_importance > 0:
           fine_u = rendering.importance_grid(n.n_importance)
-      out = rendering.render_rays(in_context(field_fn, ctx), rays['origins'], rays['directions'], t, images, feats, w2c, intr,
-                                  stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples,
+      out = rendering.render_rays(in_context(field_fn, ctx), rays['origins'], rays['directions'], t, images, feats,
+                                  w2c, intr, stride, min_views=n.min_views, min_observed_samples=n.min_observed_samples,
                                   variance_scale=gmlp_lib.variance_scales(n), spacing=n.alpha_spacing, fine_u=fine_u,
                                   original_hw=options['original_hw'],
                                   batch_depth_clamp=self.config.model.original.batch_depth_clamp,
