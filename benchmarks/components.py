@@ -4,6 +4,7 @@
   .venv/bin/python benchmarks/components.py --component=lifting --views=100
   .venv/bin/python benchmarks/components.py --component=nerf --config=configs/synthetic.py --dtype=bfloat16
   .venv/bin/python benchmarks/components.py --component=step --modes=fwd_bwd --repeats=3
+  .venv/bin/python benchmarks/components.py --component=step --config=configs/synthetic.py --context_channels=16
 
 Components (each forward 'fwd' and forward + gradients 'fwd_bwd', as the training step differentiates it):
   backbone   ResNet + FPN P2 on the source views (uint8 -> normalised -> P2); gradients w.r.t. every parameter
@@ -53,9 +54,12 @@ from nerfdet_jax.models import resnet  # noqa: E402
 COMPONENTS = ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'decode', 'step')
 
 
-def _load_config(spec: str, dtype: str | None, conv_impl: str | None, views: int | None):
+def _load_config(spec: str, dtype: str | None, conv_impl: str | None, views: int | None,
+                 context_channels: int = -1):
   config = config_utils.load_config(spec)
   config.unlock()
+  if context_channels >= 0:
+    config.nerf.context_channels = context_channels
   if dtype:
     config.model.dtype = dtype
   if conv_impl:
@@ -324,11 +328,14 @@ def main():
   parser.add_argument('--analyse_only', action='store_true', help='compile and report memory, do not run')
   parser.add_argument('--out', default='', help='also append the JSON lines to this file')
   parser.add_argument('--tag', default='', help='free text stored in the records')
+  parser.add_argument('--context_channels', type=int, default=-1,
+                      help="override nerf.context_channels, the density's spatial context (-1: the config's)")
   args = parser.parse_args()
 
-  config = _load_config(args.config, args.dtype, args.conv_impl, args.views)
+  config = _load_config(args.config, args.dtype, args.conv_impl, args.views, args.context_channels)
   base = {'benchmark': 'components', 'component': args.component, 'config': args.config,
           'dtype': config.model.dtype, 'conv3d_impl': config.model.conv3d_impl, **_sizes(config),
+          'context_channels': int(config.nerf.context_channels),
           'tag': args.tag, 'machine': common.machine()}
   if args.component == 'step':
     record = dict(base, mode='step', **step_record(config, args.repeats, args.warmup, args.analyse_only))
