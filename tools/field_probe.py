@@ -28,7 +28,6 @@ import numpy as np
 import optax
 
 from nerfdet_jax import cli
-from nerfdet_jax import lifting
 from nerfdet_jax import losses
 from nerfdet_jax import metrics
 from nerfdet_jax import rendering
@@ -62,13 +61,12 @@ def main(argv):
   mlp = gmlp_lib.from_config(n)
   # The probe's 'features' are the pooled RGB (3 channels).
   init_key, context_key = jax.random.split(jax.random.key(_SEED.value))
-  width = lifting.statistics_width(3, n.contrast_radius) + max(n.context_channels, 0)
-  params = {'gmlp': gmlp_lib.init_params(mlp, init_key, width, True)}
+  params = {'gmlp': gmlp_lib.init_params(mlp, init_key, gmlp_lib.input_width(n, 3), True)}
   context_net = gmlp_lib.context_from_config(n) if n.context_channels > 0 else None
   if context_net is not None:
-    lattice_shape = tuple(v * n.context_subdivision for v in m.n_voxels)
+    # The convolutions' parameters do not depend on the lattice's size: one point initialises them.
     params['context'] = context_net.init(
-        context_key, jnp.zeros(lattice_shape + (gmlp_lib.context_input_width(3),), jnp.float32))['params']
+        context_key, jnp.zeros((1, 1, 1, gmlp_lib.context_input_width(3)), jnp.float32))['params']
   tx = optax.adam(config.optim.lr)
   opt_state = tx.init(params)
 

@@ -228,6 +228,14 @@ def context_from_config(nerf: ml_collections.ConfigDict, conv_impl: str = 'auto'
                            **kwargs)
 
 
+def input_width(nerf: ml_collections.ConfigDict, feature_channels: int) -> int:
+  """Width of the G-MLP's per-point input besides the encoding, for statistics of RGB and `feature_channels`
+  feature channels (the model's mapped features, the field probe's pooled colours): [rgb mean, feature mean, rgb
+  exp(-var), feature exp(-var)], with `nerf.contrast_radius` > 0 the variance contrast, and with
+  `nerf.context_channels` > 0 the context volume's channels."""
+  return lifting.statistics_width(feature_channels, nerf.contrast_radius) + max(int(nerf.context_channels), 0)
+
+
 def context_input_width(feature_channels: int) -> int:
   """Channels of the context CNN's input: the view statistics and the observed share of the views."""
   return lifting.statistics_width(feature_channels) + 1

@@ -108,11 +108,9 @@ def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
 
 
 def stats_dim(config: ml_collections.ConfigDict) -> int:
-  """Width of the G-MLP's per-point input besides the encoding: the view statistics [rgb mean, feature mean, rgb
-  exp(-var), feature exp(-var)], with `nerf.contrast_radius` > 0 the variance contrast, and with
-  `nerf.context_channels` > 0 the context volume's channels."""
-  return (lifting.statistics_width(config.nerf.feature_channels, config.nerf.contrast_radius)
-          + max(int(config.nerf.context_channels), 0))
+  """Width of the G-MLP's per-point input besides the encoding (`models.gmlp.input_width` with the mapped
+  features' `nerf.feature_channels`)."""
+  return gmlp_lib.input_width(config.nerf, config.nerf.feature_channels)
 
 
 class NeRFDet(nn.Module):
@@ -181,9 +179,8 @@ class NeRFDet(nn.Module):
     outputs: dict[str, Any] = {'count': count}
     field_fn = density_fn = None
     # Per-scene (context volume, its lattice's lower corner) with config.nerf.context_channels > 0, else ():
-    # vmapped beside each scene's views, and `in_context` appends the context to the G-MLP's statistics.
+    # vmapped beside each scene's views; `in_context` (below) appends the context to the G-MLP's statistics.
     scene_context, context_spacing = (), None
-    in_context = lambda fn, ctx: gmlp_lib.with_context(fn, *ctx, context_spacing) if ctx else fn
     if self.uses_gmlp():
       if n.contrast_radius > 0 and (original.voxel_statistics or original.ray_statistics):
         raise errors.ConfigError(
@@ -219,6 +216,7 @@ class NeRFDet(nn.Module):
         context = context_module(grids)
         scene_context = (context, lower)
         context_spacing = spacing[0]
+    in_context = lambda fn, ctx: gmlp_lib.with_context(fn, *ctx, context_spacing) if ctx else fn
 
     if m.use_opacity:
       voxel_spacing = float(sum(m.voxel_size) / len(m.voxel_size)) if n.alpha_spacing else None
