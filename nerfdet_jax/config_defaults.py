@@ -269,6 +269,10 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
     n.color_mode, n.opacity_grad_scale, n.depth_weight = 'residual', 0.0, 0.1
     n.photometric_loss = 'l1'
     c.model.opacity_floor = 0.5
+  elif variant == 'context':
+    # The density's spatial context at the channel count measured on the synthetic rooms (README, "What the NeRF
+    # branch learns"): with `depth` it renders sharper views and closer depth at every seed, detecting level.
+    c.nerf.context_channels = 16
   elif variant == 'nerf_original':
     # The original's NeRF branch: ReLU density per sample, no spacing, C-MLP colour, detection gradient into
     # the G-MLP, the gate alpha V without a floor.
@@ -296,7 +300,8 @@ def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
   return True
 
 
-COMMON_VARIANTS = ('depth', 'baseline', 'nerf_only', 'nerf_learns', 'nerf_original', 'original', 'bf16')
+COMMON_VARIANTS = ('depth', 'baseline', 'nerf_only', 'nerf_learns', 'context', 'nerf_original', 'original',
+                   'bf16')
 
 
 def apply_variants(c: ml_collections.ConfigDict, arg: str | None, config_file: str,

@@ -476,7 +476,11 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   assert learns.model.opacity_floor == default.model.opacity_floor == 0.5
   assert _tiny(root, 'nerf_original').model.opacity_floor == 0.0
   assert config_utils.load_config('configs/scannet.py').model.opacity_floor == 0.0
-  # The density's spatial context is off in every shipped config, and `nerf_original` turns it off.
+  # The density's spatial context is off in every shipped config, `context` turns it on (with `depth` too) and
+  # `nerf_original` off.
+  depth_context = config_utils.load_config('configs/synthetic.py:depth,context')
+  assert depth_context.nerf.context_channels == 16 and depth_context.nerf.depth_supervision
+  assert config_utils.load_config('configs/synthetic.py:context,nerf_original').nerf.context_channels == 0
   with_context = _tiny(root, **{'nerf.context_channels': 8})
   with with_context.unlocked():
     config_defaults.apply_common_variant(with_context, 'nerf_original')
