@@ -93,7 +93,7 @@ def _gmlp(config):
 
 
 def _gmlp_params(config):
-  return jax.jit(lambda k: gmlp_lib.init_params(_gmlp(config), k, nerfdet.stats_dim(config), True))(
+  return jax.jit(lambda k: gmlp_lib.init_params(_gmlp(config), k, gmlp_lib.input_width(config.nerf, config.nerf.feature_channels), True))(
       jax.random.key(0))
 
 

@@ -107,12 +107,6 @@ def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
   return scale * x + (1.0 - scale) * jax.lax.stop_gradient(x)
 
 
-def stats_dim(config: ml_collections.ConfigDict) -> int:
-  """Width of the G-MLP's per-point input besides the encoding (`models.gmlp.input_width` with the mapped
-  features' `nerf.feature_channels`)."""
-  return gmlp_lib.input_width(config.nerf, config.nerf.feature_channels)
-
-
 class NeRFDet(nn.Module):
   """The whole detector. `config` is the full (frozen) experiment config."""
   config: ml_collections.FrozenConfigDict  # data / model / nerf / head sections are read
@@ -200,7 +194,8 @@ class NeRFDet(nn.Module):
       # One submodule, one parameter tree for both paths (the voxel opacity and the rays), which apply the tree
       # as a pure function (jax.vmap / lax.map accept it, a bound module they do not). The colour layers exist
       # only with the NeRF branch.
-      gmlp_params = gmlp_lib.from_config(n, name='gmlp').parameters(stats_dim(cfg), n.enabled)
+      gmlp_params = gmlp_lib.from_config(n, name='gmlp').parameters(gmlp_lib.input_width(n, n.feature_channels),
+                                                                    n.enabled)
       gmlp = gmlp_lib.from_config(n)
       density_fn = functools.partial(gmlp_lib.density_fn, gmlp, gmlp_params)
       field_fn = functools.partial(gmlp_lib.field_fn, gmlp, gmlp_params)
