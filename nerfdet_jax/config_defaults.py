@@ -249,59 +249,79 @@ def base_config() -> ml_collections.ConfigDict:
   return c
 
 
+def _depth(c: ml_collections.ConfigDict) -> None:
+  c.data.use_depth = True
+  c.nerf.depth_supervision = True
+
+
+def _baseline(c: ml_collections.ConfigDict) -> None:
+  # ImVoxelNet-style: no NeRF branch and no opacity weighting (the G-MLP is then unused).
+  c.nerf.enabled = False
+  c.model.use_opacity = False
+
+
+def _nerf_only(c: ml_collections.ConfigDict) -> None:
+  # The opacity is still computed (for the logs' alpha statistics); nothing downstream uses it.
+  c.model.detector = False
+
+
+def _nerf_learns(c: ml_collections.ConfigDict) -> None:
+  # The NeRF branch of the synthetic default on any dataset (README, "What the NeRF branch learns"), with its
+  # floored gate and its depth weight (0.1, used with `depth`); configs/synthetic.py applies it.
+  n = c.nerf
+  n.density_activation, n.density_bias, n.alpha_spacing = 'softplus', -1.0, True
+  n.color_mode, n.opacity_grad_scale, n.depth_weight = 'residual', 0.0, 0.1
+  n.photometric_loss = 'l1'
+  c.model.opacity_floor = 0.5
+
+
+def _context(c: ml_collections.ConfigDict) -> None:
+  # The density's spatial context at the channel count measured on the synthetic rooms (README, "What the NeRF
+  # branch learns"): with `depth` it renders sharper views and closer depth at every seed, detecting level.
+  c.nerf.context_channels = 16
+
+
+def _nerf_original(c: ml_collections.ConfigDict) -> None:
+  # The original's NeRF branch: ReLU density per sample, no spacing, C-MLP colour, detection gradient into
+  # the G-MLP, the gate alpha V without a floor.
+  n = c.nerf
+  n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
+  n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
+  n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
+  n.contrast_radius, n.photometric_loss, n.context_channels = 0, 'l2', 0
+  c.model.opacity_floor = 0.0
+
+
+def _original(c: ml_collections.ConfigDict) -> None:
+  # The original's computation throughout (the released checkpoints' model), its NeRF branch included.
+  _nerf_original(c)
+  o = c.model.original
+  o.zero_padding = o.bgr_colors = o.unpadded_lifting = o.voxel_statistics = True
+  o.ray_statistics = o.ray_pixel_offset = o.batch_depth_clamp = o.height_ratio_intrinsics = True
+  if c.data.name == 'scannet_multiview':
+    # ScanNet's 1296 x 968 colour frames resized with the keep-ratio rule (320 x 239 at the low-res size).
+    height, width = c.data.image_size
+    scale = min(width / 1296, height / 968)
+    o.image_hw = (int(968 * scale + 0.5), int(1296 * scale + 0.5))
+
+
+def _bf16(c: ml_collections.ConfigDict) -> None:
+  c.model.dtype = 'bfloat16'
+
+
+# The variants every dataset config accepts (`--config=FILE:name,name`), name -> function editing the config in
+# place; a config file's own variants come after these.
+COMMON_VARIANTS: dict[str, Callable[[ml_collections.ConfigDict], None]] = {
+    'depth': _depth, 'baseline': _baseline, 'nerf_only': _nerf_only, 'nerf_learns': _nerf_learns,
+    'context': _context, 'nerf_original': _nerf_original, 'original': _original, 'bf16': _bf16}
+
+
 def apply_common_variant(c: ml_collections.ConfigDict, variant: str) -> bool:
   """Applies a variant shared by every dataset config in place; returns False if `variant` is not one of them."""
-  if variant == 'depth':
-    c.data.use_depth = True
-    c.nerf.depth_supervision = True
-  elif variant == 'baseline':
-    # ImVoxelNet-style: no NeRF branch and no opacity weighting (the G-MLP is then unused).
-    c.nerf.enabled = False
-    c.model.use_opacity = False
-  elif variant == 'nerf_only':
-    # The opacity is still computed (for the logs' alpha statistics); nothing downstream uses it.
-    c.model.detector = False
-  elif variant == 'nerf_learns':
-    # The NeRF branch of the synthetic default on any dataset (README, "What the NeRF branch learns"), with its
-    # floored gate and its depth weight (0.1, used with `depth`); configs/synthetic.py applies it.
-    n = c.nerf
-    n.density_activation, n.density_bias, n.alpha_spacing = 'softplus', -1.0, True
-    n.color_mode, n.opacity_grad_scale, n.depth_weight = 'residual', 0.0, 0.1
-    n.photometric_loss = 'l1'
-    c.model.opacity_floor = 0.5
-  elif variant == 'context':
-    # The density's spatial context at the channel count measured on the synthetic rooms (README, "What the NeRF
-    # branch learns"): with `depth` it renders sharper views and closer depth at every seed, detecting level.
-    c.nerf.context_channels = 16
-  elif variant == 'nerf_original':
-    # The original's NeRF branch: ReLU density per sample, no spacing, C-MLP colour, detection gradient into
-    # the G-MLP, the gate alpha V without a floor.
-    n = c.nerf
-    n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
-    n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
-    n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
-    n.contrast_radius, n.photometric_loss, n.context_channels = 0, 'l2', 0
-    c.model.opacity_floor = 0.0
-  elif variant == 'original':
-    # The original's computation throughout (the released checkpoints' model), its NeRF branch included.
-    apply_common_variant(c, 'nerf_original')
-    o = c.model.original
-    o.zero_padding = o.bgr_colors = o.unpadded_lifting = o.voxel_statistics = True
-    o.ray_statistics = o.ray_pixel_offset = o.batch_depth_clamp = o.height_ratio_intrinsics = True
-    if c.data.name == 'scannet_multiview':
-      # ScanNet's 1296 x 968 colour frames resized with the keep-ratio rule (320 x 239 at the low-res size).
-      height, width = c.data.image_size
-      scale = min(width / 1296, height / 968)
-      o.image_hw = (int(968 * scale + 0.5), int(1296 * scale + 0.5))
-  elif variant == 'bf16':
-    c.model.dtype = 'bfloat16'
-  else:
+  if variant not in COMMON_VARIANTS:
     return False
+  COMMON_VARIANTS[variant](c)
   return True
-
-
-COMMON_VARIANTS = ('depth', 'baseline', 'nerf_only', 'nerf_learns', 'context', 'nerf_original', 'original',
-                   'bf16')
 
 
 def apply_variants(c: ml_collections.ConfigDict, arg: str | None, config_file: str,
@@ -314,7 +334,7 @@ def apply_variants(c: ml_collections.ConfigDict, arg: str | None, config_file: s
       continue
     if variant not in own:
       raise errors.ConfigError(f'Unknown variant {variant!r} of {config_file}; known: '
-                               f'{", ".join(COMMON_VARIANTS + tuple(own))} (comma-separated).')
+                               f'{", ".join((*COMMON_VARIANTS, *own))} (comma-separated).')
     own[variant](c)
   c.lock()
   return c

@@ -12,6 +12,7 @@ import pytest
 
 from nerfdet_jax import config_defaults
 from nerfdet_jax import config_utils
+from nerfdet_jax import errors
 from nerfdet_jax import eval_lib
 from nerfdet_jax import novel_views
 from nerfdet_jax import geometry
@@ -486,6 +487,11 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
     config_defaults.apply_common_variant(with_context, 'nerf_original')
   assert with_context.nerf.context_channels == 0
   assert default.nerf.context_channels == scannet.context_channels == 0
+  # An unknown name is refused with every known one listed: the common variants and the file's own.
+  with pytest.raises(errors.ConfigError, match="Unknown variant 'tinny'") as refused:
+    config_utils.load_config('configs/synthetic.py:tinny')
+  for name in (*config_defaults.COMMON_VARIANTS, 'tiny'):
+    assert name in str(refused.value), name
 
 
 def _with_neck_input(model):
