@@ -77,20 +77,26 @@ def test_bev_corners_counter_clockwise_and_yaw_convention():
   assert signed > 0
 
 
+# Jitted as the losses and the evaluation run them: op by op, one call dispatches (and compiles) hundreds of small
+# ops, and the finite-difference check calls it many times.
+_oriented_iou = jax.jit(boxes_lib.oriented_iou, static_argnames='bev')
+_oriented_iou_aligned = jax.jit(boxes_lib.oriented_iou_aligned, static_argnames='bev')
+
+
 def test_oriented_iou_with_zero_yaw_is_the_axis_aligned_iou():
   rng = np.random.default_rng(0)
   a, b = _random_boxes(rng, 40), _random_boxes(rng, 30)
   a[:, 6] = 0
   b[:, 6] = 0
-  np.testing.assert_allclose(boxes_lib.oriented_iou(a, b), boxes_lib.axis_aligned_iou(a[:, :6], b[:, :6]),
+  np.testing.assert_allclose(_oriented_iou(a, b), boxes_lib.axis_aligned_iou(a[:, :6], b[:, :6]),
                              atol=2e-6)
 
 
 def test_oriented_iou_against_polygon_clipping():
   rng = np.random.default_rng(1)
   a, b = _random_boxes(rng, 25), _random_boxes(rng, 20)
-  got3d = np.asarray(boxes_lib.oriented_iou(a, b))
-  gotbev = np.asarray(boxes_lib.oriented_iou(a, b, bev=True))
+  got3d = np.asarray(_oriented_iou(a, b))
+  gotbev = np.asarray(_oriented_iou(a, b, bev=True))
   want3d = np.array([[_iou_reference(x, y) for y in b] for x in a])
   wantbev = np.array([[_iou_reference(x, y, bev=True) for y in b] for x in a])
   assert np.sum(want3d > 0.05) > 40          # many overlapping pairs, not only zeros
@@ -113,20 +119,20 @@ def test_oriented_iou_against_polygon_clipping():
 ])
 def test_oriented_iou_hand_made_cases(name, a, b, want):
   a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
-  got = float(boxes_lib.oriented_iou_aligned(a, b))
+  got = float(_oriented_iou_aligned(a, b))
   assert got == pytest.approx(want, abs=2e-5), name
-  assert float(boxes_lib.oriented_iou_aligned(b, a)) == pytest.approx(want, abs=2e-5), name
+  assert float(_oriented_iou_aligned(b, a)) == pytest.approx(want, abs=2e-5), name
   assert _iou_reference(a, b) == pytest.approx(want, abs=1e-6), name
 
 
 def test_oriented_iou_gradient_by_finite_differences():
   rng = np.random.default_rng(2)
   checked = 0
+  f = _oriented_iou_aligned
   for a, b in zip(_random_boxes(rng, 40, 0.4), _random_boxes(rng, 40, 0.4)):
     iou = _iou_reference(a, b)
     if not 0.1 < iou < 0.9:
       continue
-    f = lambda x, y: boxes_lib.oriented_iou_aligned(x, y)
     check_grads(f, (jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)), order=1, modes=('rev',),
                 eps=1e-3, atol=2e-2, rtol=2e-2)
     grad = jax.grad(f, argnums=(0, 1))(a, b)
@@ -134,11 +140,11 @@ def test_oriented_iou_gradient_by_finite_differences():
     checked += 1
   assert checked >= 5
   # Finite and zero where the boxes do not meet; finite for identical boxes.
-  far = jax.grad(lambda x: boxes_lib.oriented_iou_aligned(x, jnp.asarray([5.0, 0, 0, 1, 1, 1, 0.2])))(
+  far = jax.grad(lambda x: _oriented_iou_aligned(x, jnp.asarray([5.0, 0, 0, 1, 1, 1, 0.2])))(
       jnp.asarray([0.0, 0, 0, 1, 1, 1, 0.4]))
   np.testing.assert_array_equal(far, 0.0)
   same = jnp.asarray([0.0, 0, 0, 2, 1, 1, 0.3])
-  assert np.all(np.isfinite(jax.grad(lambda x: boxes_lib.oriented_iou_aligned(x, same))(same)))
+  assert np.all(np.isfinite(jax.grad(lambda x: _oriented_iou_aligned(x, same))(same)))
 
 
 # ------------------------------------------------------------------ NMS

@@ -254,7 +254,8 @@ def test_nerf_lr_mult_scales_the_nerf_branch_first_step(base, mult):
   abstract = train_lib.init_variables(config, train_lib.create_model(config), abstract=True)['params']
   params = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), abstract)
   tx = train_lib.make_optimizer(config, params, steps_per_epoch=10)
-  updates, _ = tx.update(jax.tree.map(jnp.ones_like, params), tx.init(params), params)
+  # Jitted: op by op, the optimiser's update over every leaf dispatches (and compiles) thousands of small ops.
+  updates = jax.jit(lambda p: tx.update(jax.tree.map(jnp.ones_like, p), tx.init(p), p)[0])(params)
   labels = train_lib.param_labels(params, config)
   lr, o = float(train_lib.lr_schedule(config, 10)(0)), config.optim
   want = {'default': lr, 'backbone': lr * o.backbone_lr_mult, 'nerf': lr * mult, 'frozen': 0.0}
