@@ -145,17 +145,24 @@ def _state_init_fn(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx
 
 
 def abstract_state(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation,
-                   mesh) -> TrainState:
+                   mesh, variables: dict | None = None) -> TrainState:
   """The train state's shapes, dtypes and (replicated) shardings, computed without running anything: the target
-  of a checkpoint restore."""
+  of a checkpoint restore. `variables`: the model's abstract variables when already at hand
+  (`init_variables(..., abstract=True)`), so that the model is not traced again for them."""
   key = jax.random.key(config.seed, impl=config.rng_impl)
-  shapes = jax.eval_shape(_state_init_fn(config, model, tx), key, None)
+  if variables is None:
+    shapes = jax.eval_shape(_state_init_fn(config, model, tx), key, None)
+  else:
+    params = variables['params']
+    shapes = TrainState(step=jax.ShapeDtypeStruct((), jnp.int32), params=params,
+                        batch_stats=variables.get('batch_stats', {}), opt_state=jax.eval_shape(tx.init, params),
+                        rng=jax.eval_shape(lambda k: jax.random.key_data(jax.random.split(k, 3)[2]), key))
   return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding.replicated(mesh)), shapes)
 
 
 def init_state(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation,
                mesh, seed: int | None = None) -> TrainState:
-  """Creates the replicated train state directly with its sharding (shapes from jax.eval_shape).
+  """Creates the replicated train state directly with its sharding.
 
   With config.model.backbone.pretrained, the file's backbone parameters and BatchNorm statistics replace the
   initialised ones before the optimiser state is created.
@@ -164,9 +171,8 @@ def init_state(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: op
   backbone = pretrained.load_backbone(config)   # None without a pretrained file
   init_fn = _state_init_fn(config, model, tx)
   key = jax.random.key(seed, impl=config.rng_impl)
-  abstract = jax.eval_shape(init_fn, key, backbone)
-  shardings = jax.tree.map(lambda _: sharding.replicated(mesh), abstract)
-  return jax.jit(init_fn, out_shardings=shardings)(key, backbone)
+  # One sharding for every leaf (a prefix of the output tree): the model is traced once, not again for its shapes.
+  return jax.jit(init_fn, out_shardings=sharding.replicated(mesh))(key, backbone)
 
 
 def init_variables(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet | None = None, seed: int = 0,
@@ -348,14 +354,15 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict
                total_steps, sharding.global_batch_size(config), jax.device_count())
 
   model = create_model(config)
-  tx = make_optimizer(config, init_variables(config, model, abstract=True)['params'], spe)
+  shapes = init_variables(config, model, abstract=True)
+  tx = make_optimizer(config, shapes['params'], spe)
   train_step = make_train_step(config, model, tx, mesh)
   evaluator = eval_lib.Evaluator(config, model, mesh)   # compiled at the first evaluation, reused by the others
 
   loader = pipeline.make_loader(config, 'train', train=True)
   data_iter = iter(loader)
   checkpoints = ckpt_lib.RunCheckpoints(workdir, keep=r.keep_checkpoints)
-  start, state = checkpoints.restore_latest_intact(abstract_state(config, model, tx, mesh), data_iter)
+  start, state = checkpoints.restore_latest_intact(abstract_state(config, model, tx, mesh, shapes), data_iter)
   if start is None:
     state = init_state(config, model, tx, mesh)
   else:

@@ -71,6 +71,20 @@ def test_param_labels_follow_the_original_freezing(setup):
   assert {'neck', 'head', 'gmlp', 'mapping', 'fpn'} <= set(params)
 
 
+def test_abstract_state_from_the_variables_is_the_traced_one(setup):
+  """The restore target built from the model's abstract variables (what training does, tracing the model once)
+  has the tree, shapes, dtypes and shardings of the one traced from the whole state's initialisation."""
+  config, model, tx, mesh = setup['config'], setup['model'], setup['tx'], setup['mesh']
+  traced = train_lib.abstract_state(config, model, tx, mesh)
+  shapes = train_lib.init_variables(config, model, abstract=True)
+  built = train_lib.abstract_state(config, model, tx, mesh, shapes)
+  assert jax.tree.structure(built) == jax.tree.structure(traced)
+  for a, b in zip(jax.tree.leaves(built), jax.tree.leaves(traced)):
+    assert (a.shape, a.dtype, a.sharding) == (b.shape, b.dtype, b.sharding)
+  real = setup['state']
+  assert [(x.shape, x.dtype) for x in jax.tree.leaves(real)] == [(x.shape, x.dtype) for x in jax.tree.leaves(built)]
+
+
 def test_frozen_parameters_unchanged_and_backbone_lr_scaled(setup):
   config, state = setup['config'], setup['state']
   batch = sharding.device_batch(setup['batch'], setup['mesh'])
