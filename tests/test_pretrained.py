@@ -107,8 +107,8 @@ def test_first_conv_matches_a_direct_numpy_convolution(r18):
   path, state = r18
   loaded = pretrained.load_resnet(path, 18)
   images = np.random.default_rng(1).normal(size=(2, 21, 26, 3)).astype(np.float32)
-  _, inter = resnet.ResNet(depth=18).apply(loaded, jnp.asarray(images), capture_intermediates=True,
-                                           mutable=['intermediates'])
+  forward = lambda v, x: resnet.ResNet(depth=18).apply(v, x, capture_intermediates=True, mutable=['intermediates'])
+  _, inter = jax.jit(forward)(loaded, jnp.asarray(images))
   got = np.asarray(inter['intermediates']['conv1']['__call__'][0])
   # torch Conv2d(3, 64, 7, stride 2, padding 3, no bias) with OIHW weights, by explicit sums.
   weight = state['conv1.weight'].astype(np.float64)

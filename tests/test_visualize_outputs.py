@@ -455,8 +455,9 @@ def test_training_evaluation_logs_the_box_overlay(runs, tmp_path):
   # The histograms of the evaluation: the observed voxels' opacity and the detections' scores, at the step.
   [opacity] = acc.Histograms('val/opacity')
   first = next(iter(pipeline.make_loader(config, 'validation', train=False)))
-  count = runs['model'].apply(runs['variables'], {k: v[:1] for k, v in first.items() if k != 'scene_id'},
-                              train=False, render=False)['count']
+  # Jitted: only the geometry is needed for the count, the rest is compiled away (op by op it runs the model).
+  count = jax.jit(lambda v, b: runs['model'].apply(v, b, train=False, render=False)['count'])(
+      runs['variables'], {k: v[:1] for k, v in first.items() if k != 'scene_id'})
   observed = int(np.sum(np.asarray(count) > 0))
   assert opacity.step == 7 and opacity.histogram_value.num == observed > 0
   assert 0.0 <= opacity.histogram_value.min < opacity.histogram_value.max <= 1.0
