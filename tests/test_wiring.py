@@ -185,7 +185,7 @@ def test_total_is_the_weighted_sum_of_its_terms(root):
   batch = _batch(config)
   outputs, _ = jax.jit(lambda v, b: model.apply(v, b, train=True, rngs={'nerf': jax.random.key(2)},
                                                 mutable=['batch_stats']))(variables, batch)
-  terms = objective.compute_losses(outputs, batch, config)
+  terms = jax.jit(lambda o, b: objective.compute_losses(o, b, config))(outputs, batch)   # op by op: ~40 s
   want = (0.7 * terms['cls'] + 1.3 * terms['centerness'] + 2.0 * terms['bbox'] + 0.4 * terms['photometric']
           + 3.0 * terms['depth'] + 0.05 * terms['distortion'])
   assert all(float(terms[k]) > 0 for k in ('cls', 'centerness', 'bbox', 'photometric', 'depth', 'distortion'))
@@ -256,8 +256,9 @@ def test_context_volume_feeds_both_paths_and_learns_from_both_losses(root):
   mlp = gmlp_lib.from_config(n)
   density = lambda p, s: gmlp_lib.density_fn(mlp, params['gmlp'], p, jnp.concatenate([s, flat_context], -1))
   spacing = float(np.mean(m.voxel_size)) if n.alpha_spacing else None
-  alpha, _ = lifting.voxel_opacity(density, points, images, mapped, batch['world2cam'][0], batch['intrinsics'][0],
-                                   m.feature_stride, variance_scale=scale, spacing=spacing)
+  alpha, _ = jax.jit(lambda: lifting.voxel_opacity(density, points, images, mapped, batch['world2cam'][0],
+                                                   batch['intrinsics'][0], m.feature_stride, variance_scale=scale,
+                                                   spacing=spacing))()
   np.testing.assert_allclose(np.asarray(outputs['alpha'][0]), np.asarray(alpha), rtol=1e-3, atol=1e-4)
   # The rendered field at the voxel points: the G-MLP on [statistics, context] along any direction.
   sigma, _ = gmlp_lib.scene_field_fn(n, fields)(jnp.reshape(points, (-1, 3)), stats, jnp.asarray([0.0, 0.0, 1.0]))
@@ -409,8 +410,8 @@ def test_two_scenes_on_one_device_are_the_mean_of_each_alone(root):
   variables = train_lib.init_variables(config, model)
   pair = _batch(config, num_scenes=2, train=False)
   # Evaluation mode (running statistics, deterministic rays) so that a scene does not see its batch mates.
-  run = jax.jit(lambda v, b: model.apply(v, b, train=False, render=True))
-  terms_of = lambda b: objective.compute_losses(run(variables, b), b, config)
+  terms_of = jax.jit(lambda b: objective.compute_losses(model.apply(variables, b, train=False, render=True), b,
+                                                        config))
   together = terms_of(pair)
   alone = [terms_of(jax.tree.map(lambda x, s=s: x[s:s + 1], pair)) for s in range(2)]
   for name in ('cls', 'centerness', 'bbox', 'photometric', 'depth', 'total'):
