@@ -155,8 +155,8 @@ def test_batch_depth_clamp_uses_the_range_of_all_rays():
   args = (transparent, jnp.zeros((2, 3)), jnp.asarray([[0, 0, 1.0], [0, 0, 1.0]]), t, jnp.asarray(colors),
           jnp.zeros((2, 3, 4, 2)), jnp.asarray(world2cam), jnp.asarray(intrinsics), 4)
   # Nothing is opaque: the depth 0 / (0 + 1e-8) = 0 is clamped to the lower bound, each ray's or the batch's.
-  own = rendering.render_rays(*args)['depth']
-  batch = rendering.render_rays(*args, batch_depth_clamp=True)['depth']
+  depth = jax.jit(lambda clamp: rendering.render_rays(*args, batch_depth_clamp=clamp)['depth'], static_argnums=0)
+  own, batch = depth(False), depth(True)
   np.testing.assert_allclose(np.asarray(own), [1.0, 0.5])
   np.testing.assert_allclose(np.asarray(batch), [0.5, 0.5])
 
