@@ -93,8 +93,8 @@ def _gmlp(config):
 
 
 def _gmlp_params(config):
-  return jax.jit(lambda k: gmlp_lib.init_params(_gmlp(config), k, gmlp_lib.input_width(config.nerf, config.nerf.feature_channels), True))(
-      jax.random.key(0))
+  width = gmlp_lib.input_width(config.nerf, config.nerf.feature_channels)
+  return jax.jit(lambda k: gmlp_lib.init_params(_gmlp(config), k, width, True))(jax.random.key(0))
 
 
 def _source_views(config, scene, rng):

@@ -128,6 +128,13 @@ def make_optimizer(config: ml_collections.ConfigDict, params: Any, steps_per_epo
 
 # ----------------------------------------------------------------------------------------------- state
 
+def _state_from_variables(variables: dict, tx: optax.GradientTransformation, run_key: jax.Array) -> TrainState:
+  """A fresh train state (step 0, a new optimiser state) around the model's variables."""
+  params = variables['params']
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, batch_stats=variables.get('batch_stats', {}),
+                    opt_state=tx.init(params), rng=jax.random.key_data(run_key))
+
+
 def _state_init_fn(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx: optax.GradientTransformation):
   batch = jax.tree.map(jnp.asarray, example_batch(config, 1, train=True))
 
@@ -136,10 +143,7 @@ def _state_init_fn(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx
     variables = model.init({'params': param_key, 'nerf': nerf_key}, batch, train=True)
     if backbone is not None:
       variables = pretrained.replace_backbone(variables, backbone)
-    params = variables['params']
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                      batch_stats=variables.get('batch_stats', {}), opt_state=tx.init(params),
-                      rng=jax.random.key_data(run_key))
+    return _state_from_variables(variables, tx, run_key)
 
   return init_fn
 
@@ -153,10 +157,7 @@ def abstract_state(config: ml_collections.ConfigDict, model: nerfdet.NeRFDet, tx
   if variables is None:
     shapes = jax.eval_shape(_state_init_fn(config, model, tx), key, None)
   else:
-    params = variables['params']
-    shapes = TrainState(step=jax.ShapeDtypeStruct((), jnp.int32), params=params,
-                        batch_stats=variables.get('batch_stats', {}), opt_state=jax.eval_shape(tx.init, params),
-                        rng=jax.eval_shape(lambda k: jax.random.key_data(jax.random.split(k, 3)[2]), key))
+    shapes = jax.eval_shape(lambda v, k: _state_from_variables(v, tx, k), variables, key)
   return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding.replicated(mesh)), shapes)
 
 
