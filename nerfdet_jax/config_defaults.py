@@ -143,6 +143,10 @@ def base_config() -> ml_collections.ConfigDict:
   n.density_bias = 0.0                  # added to the sigma head's output before the activation (original: 0)
   n.color_mode = 'mlp'                  # 'mlp' (the original's C-MLP), 'residual' (C-MLP logit on top of the
                                         # sources' mean colour) or 'mean' (the sources' mean colour): GeometryMLP
+  n.color_sharpness = 0.0               # > 0: on the rays, that mean colour weights the sources by how close
+                                        # they look along the ray, exp(k (cos - 1)) (IBRNet-like blending,
+                                        # `lifting.direction_weighted_colors`); 0: the plain mean (the original
+                                        # has no such colour: 'mlp')
   n.variance_scale = 1.0                # k in the G-MLP input exp(-k var) (original: 1)
   n.rgb_variance_scale = 0.0            # > 0: the colour channels' own k (variance_scale then scales only the
                                         # features); 0: variance_scale for every channel (original: 0)
@@ -288,7 +292,7 @@ def _nerf_original(c: ml_collections.ConfigDict) -> None:
   n.density_activation, n.density_bias, n.alpha_spacing = 'relu', 0.0, False
   n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
   n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
-  n.contrast_radius, n.photometric_loss, n.context_channels = 0, 'l2', 0
+  n.contrast_radius, n.photometric_loss, n.context_channels, n.color_sharpness = 0, 'l2', 0, 0.0
   c.model.opacity_floor = 0.0
 
 

@@ -217,6 +217,68 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
   return stats, count
 
 
+def direction_weighted_colors(points: Array, directions: Array, images: Array, world2cam: Array,
+                              intrinsics: Array, sharpness: float, *, remat: bool = True) -> tuple[Array, Array]:
+  """The sources' colours at each point, weighted by how close each source's viewing direction is to the ray's.
+
+  An image-based colour in the manner of IBRNet's blending: a source v that observes the point p (the rule of
+  `view_statistics`) gets the weight exp(k (cos theta_v - 1)), theta_v the angle between the rendered ray's
+  direction and the direction from v's camera centre to p; the colour is the weighted mean of the bilinearly
+  sampled source colours. k = 0 gives the plain mean of `view_statistics`; a large k the colour of the source
+  that looks along the ray. Where the point is off the surface, a source near the target's viewpoint sees, at the
+  point's projection, almost what the target sees along the ray (little parallax), where the plain mean mixes
+  the colours of distant views that see the point at other pixels: the weighted colour is sharper where the depth
+  is wrong. The weights are normalised on the fly (a running maximum, as an online softmax), so any k is exact in
+  float32. No gradient flows to the weights (points and cameras are data); it flows to `images`.
+
+  Args:
+    points: [N, 3] world metres.
+    directions: [3] (one ray) or [N, 3] world-frame directions of the rendered rays (any length).
+    images: [V, H, W, 3] float RGB in [0, 1].
+    world2cam: [V, 4, 4] world -> camera.
+    intrinsics: [V, 3, 3] at image resolution.
+    sharpness: k >= 0.
+    remat: checkpoint the per-view scan body.
+
+  Returns:
+    colors: [N, 3] float32, 0 where no view observes the point.
+    n_views: [N] float32, the views that observe each point.
+  """
+  _check_views('images', images, world2cam, intrinsics)
+  if sharpness < 0:
+    raise ValueError(f'sharpness must be >= 0 (config.nerf.color_sharpness), got {sharpness}.')
+  height, width = images.shape[1:3]
+  points = points.astype(jnp.float32)
+  rays = jnp.broadcast_to(jnp.asarray(directions, jnp.float32), points.shape)
+  rays = rays / jnp.maximum(jnp.linalg.norm(rays, axis=-1, keepdims=True), 1e-12)
+  centres = geometry.invert_rigid(world2cam.astype(jnp.float32))[:, :3, 3]
+
+  def body(carry, view):
+    color_sum, weight_sum, top, count = carry
+    view_image, view_world2cam, view_intrinsics, centre = view
+    uv, depth = geometry.project_points(points, view_world2cam, view_intrinsics)
+    u, v = uv[:, 0], uv[:, 1]
+    observed = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (depth > 0)
+    seen_from = points - centre
+    seen_from = seen_from / jnp.maximum(jnp.linalg.norm(seen_from, axis=-1, keepdims=True), 1e-12)
+    score = jnp.where(observed, sharpness * (jnp.sum(rays * seen_from, axis=-1) - 1.0), top)
+    new_top = jnp.maximum(top, score)
+    decay = jnp.exp(top - new_top)
+    weight = jnp.where(observed, jnp.exp(score - new_top), 0.0)
+    color = bilinear_sample(view_image, uv).astype(jnp.float32)
+    return (color_sum * decay[:, None] + weight[:, None] * color, weight_sum * decay + weight, new_top,
+            count + observed.astype(jnp.float32)), None
+
+  n_points = points.shape[0]
+  # The running maximum starts at the lowest possible score (-2k), so the first observing view never rescales
+  # the zero sums by an overflowing factor.
+  init = (jnp.zeros((n_points, 3), jnp.float32), jnp.zeros((n_points,), jnp.float32),
+          jnp.full((n_points,), -2.0 * sharpness, jnp.float32), jnp.zeros((n_points,), jnp.float32))
+  color_sum, weight_sum, _, count = _scan_views(body, init, (images, world2cam, intrinsics, centres), remat)
+  colors = jnp.where(count[:, None] > 0, color_sum / jnp.maximum(weight_sum, 1e-30)[:, None], 0.0)
+  return colors, count
+
+
 # Added to both sides of the variance ratio of `variance_contrast`: a colour variance (of values in [0, 1]) below
 # this, a standard deviation of 0.01 (2.6 grey levels), counts as consistent (JPEG noise, untextured surfaces).
 CONTRAST_FLOOR = 1e-4

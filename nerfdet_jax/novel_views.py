@@ -45,7 +45,7 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
         config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
         spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius,
-        **nerfdet.ray_options(config))
+        color_sharpness=gmlp_lib.color_sharpness(n), **nerfdet.ray_options(config))
 
   return jax.jit(render)
 

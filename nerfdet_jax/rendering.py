@@ -255,7 +255,7 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
                min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0, spacing: bool = False,
                fine_u: Array | None = None, original_hw: Sequence[int] | None = None,
                depth_bounds: tuple[Array, Array] | None = None, contrast_radius: int = 0,
-               remat: bool = True) -> dict[str, Array]:
+               color_sharpness: float = 0.0, remat: bool = True) -> dict[str, Array]:
   """Renders ONE ray from the source views: view statistics at its samples -> field -> volume rendering.
 
   With `fine_u` (coarse-to-fine, one shared field as the original's unused fine pass would have it), the coarse
@@ -268,7 +268,8 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
 
   Args:
     field_fn: pure function (points [S, 3], stats [S, F], direction [3]) -> (sigma [S], rgb [S, 3]); see
-      `render_rays` for how to build one from GeometryMLP parameters.
+      `render_rays` for how to build one from GeometryMLP parameters. With color_sharpness > 0 it is called with
+      a fourth argument, the image-based colours [S, 3] (`models.gmlp.field_fn`'s base_rgb).
     origin: [3] world metres.
     direction: [3] world frame, camera-z 1 in its target camera (t is camera depth).
     t: [S] sample depths, metres.
@@ -284,6 +285,9 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     contrast_radius: > 0: the field's statistics get one more channel, `lifting.variance_contrast` of the colour
       variance over +-radius samples along the ray (over all samples in depth order with fine_u); 0: none (the
       original). Not with original_hw.
+    color_sharpness: > 0: the field's image-based colour (the base of `color_mode` 'residual' / 'mean') is
+      `lifting.direction_weighted_colors` with this sharpness, the sources weighted by how close they look along
+      the ray; 0: the plain mean of the statistics. Not with original_hw.
 
   Returns:
     dict(rgb [3], depth [], median_depth [], opacity [], weights [S (+ Sf)], distortion [] (`distortion` of the
@@ -299,31 +303,39 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     else:
       stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, feature_stride,
                                                variance_scale=variance_scale, remat=remat)
-    return points, stats, n_views
+    base = None
+    if color_sharpness > 0:
+      base, _ = lifting.direction_weighted_colors(points, direction, images, world2cam, intrinsics,
+                                                  color_sharpness, remat=remat)
+    return points, stats, n_views, base
 
   if contrast_radius > 0 and original_hw is not None:
     raise ValueError('contrast_radius needs the statistics of lifting.view_statistics, not the original\'s '
                      '(original_hw).')
+  if color_sharpness > 0 and original_hw is not None:
+    raise ValueError('color_sharpness weights the sources of lifting.view_statistics, not the original\'s '
+                     'statistics (original_hw).')
 
-  def composite(ts, points, stats, n_views):
+  def composite(ts, points, stats, n_views, base):
     stats = lifting.with_variance_contrast(stats, n_views, contrast_radius, ts.shape, variance_scale)
-    sigma, rgb = field_fn(points, stats, direction)
+    sigma, rgb = field_fn(points, stats, direction) if base is None else field_fn(points, stats, direction, base)
     out = volume_render(sigma, rgb, ts, sample_spacing(ts, direction) if spacing else None, depth_bounds)
     steps = jnp.diff(ts.astype(jnp.float32))
     out['distortion'] = distortion(out['weights'], ts, jnp.concatenate([steps, steps[-1:]]))
     return out
 
-  points, stats, n_views = statistics(t)
-  out = composite(t, points, stats, n_views)
+  points, stats, n_views, base = statistics(t)
+  out = composite(t, points, stats, n_views, base)
   observed = n_views >= min_views
   if fine_u is not None:
     fine_t = sample_pdf(0.5 * (t[1:] + t[:-1]), out['weights'][1:-1], fine_u)
-    fine_points, fine_stats, fine_views = statistics(fine_t)
+    fine_points, fine_stats, fine_views, fine_base = statistics(fine_t)
     order = jnp.argsort(jnp.concatenate([t, fine_t]))
     all_t = jnp.concatenate([t, fine_t])[order]
     coarse = out
     out = composite(all_t, jnp.concatenate([points, fine_points])[order],
-                    jnp.concatenate([stats, fine_stats])[order], jnp.concatenate([n_views, fine_views])[order])
+                    jnp.concatenate([stats, fine_stats])[order], jnp.concatenate([n_views, fine_views])[order],
+                    None if base is None else jnp.concatenate([base, fine_base])[order])
     out['coarse_rgb'], out['coarse_depth'] = coarse['rgb'], coarse['depth']
   out['observed'] = observed
   out['valid'] = jnp.sum(observed) >= min_observed_samples
@@ -334,7 +346,8 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
                 world2cam: Array, intrinsics: Array, feature_stride: float, min_views: int = 2,
                 min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0, spacing: bool = False,
                 fine_u: Array | None = None, original_hw: Sequence[int] | None = None,
-                batch_depth_clamp: bool = False, contrast_radius: int = 0, remat: bool = True) -> dict[str, Array]:
+                batch_depth_clamp: bool = False, contrast_radius: int = 0, color_sharpness: float = 0.0,
+                remat: bool = True) -> dict[str, Array]:
   """`render_ray` vmapped over rays (the source views are shared, not copied per ray).
 
   `field_fn` must be a pure function of arrays so that vmap applies; close it over the parameters:
@@ -359,7 +372,7 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
     return render_ray(field_fn, origin, direction, ray_t, images, features, world2cam, intrinsics,
                       feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
                       spacing=spacing, fine_u=ray_u, original_hw=original_hw, depth_bounds=bounds,
-                      contrast_radius=contrast_radius, remat=remat)
+                      contrast_radius=contrast_radius, color_sharpness=color_sharpness, remat=remat)
 
   u_axis = None if fine_u is None or fine_u.ndim == 1 else 0
   return jax.vmap(one_ray, in_axes=(0, 0, 0 if t.ndim == 2 else None, u_axis))(origins, directions, t, fine_u)
@@ -370,7 +383,8 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
                  source_intrinsics: Array, feature_stride: float, chunk: int, margin: int = 0,
                  min_views: int = 2, min_observed_samples: int = 9, *, variance_scale: lifting.VarianceScale = 1.0,
                  spacing: bool = False, n_importance: int = 0, original_hw: Sequence[int] | None = None,
-                 pixel_offset: float = 0.0, contrast_radius: int = 0) -> dict[str, Array]:
+                 pixel_offset: float = 0.0, contrast_radius: int = 0,
+                 color_sharpness: float = 0.0) -> dict[str, Array]:
   """Renders every pixel of one (target) view with deterministic samples, `chunk` rays at a time.
 
   Rays go through the pixel centres of the margin-cropped image (u in [margin, W - margin), v likewise); chunks
@@ -390,7 +404,7 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
     n_importance: fine samples per ray on `importance_grid` (0: the coarse samples only).
     original_hw: as `render_ray`.
     pixel_offset: added to the pixel coordinates of the rays (the original's 0.5).
-    contrast_radius: as `render_ray`.
+    contrast_radius, color_sharpness: as `render_ray`.
 
   Returns:
     dict(rgb [H', W', 3], depth [H', W'], median_depth [H', W'] (`volume_render`), opacity [H', W'],
@@ -411,7 +425,8 @@ def render_image(field_fn: FieldFn, intrinsics: Array, world2cam: Array, image_h
   def one_ray(ray):
     out = render_ray(field_fn, ray[0], ray[1], t, images, features, source_world2cam, source_intrinsics,
                      feature_stride, min_views, min_observed_samples, variance_scale=variance_scale,
-                     spacing=spacing, fine_u=fine_u, original_hw=original_hw, contrast_radius=contrast_radius)
+                     spacing=spacing, fine_u=fine_u, original_hw=original_hw, contrast_radius=contrast_radius,
+                     color_sharpness=color_sharpness)
     return {key: out[key] for key in ('rgb', 'depth', 'median_depth', 'opacity', 'valid')}
 
   out = jax.lax.map(one_ray, (origins, directions), batch_size=chunk)

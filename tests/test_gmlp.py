@@ -2,9 +2,11 @@
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 
+from nerfdet_jax import errors
 from nerfdet_jax import geometry
 from nerfdet_jax.models import gmlp as gmlp_lib
 from nerfdet_jax.models.gmlp import GeometryMLP
@@ -135,6 +137,14 @@ def test_colour_modes():
         {'params': params}, points, stats, directions)
     want = mean if mode == 'mean' else 1 / (1 + np.exp(-(logit(mean) + logit(np.asarray(plain, np.float64)))))
     np.testing.assert_allclose(rgb, want, rtol=1e-4, atol=1e-6)
+    # A given image-based colour (the rays' direction-weighted one) replaces the statistics' mean; the density
+    # does not change.
+    base_rgb = np.random.default_rng(3).uniform(0.1, 0.9, (len(points), 3)).astype(np.float32)
+    sigma_given, rgb = GeometryMLP(width=16, depth=2, pe_freqs=2, dir_freqs=1, color_width=8,
+                                   color_mode=mode).apply({'params': params}, points, stats, directions, base_rgb)
+    want = base_rgb if mode == 'mean' else 1 / (1 + np.exp(-(logit(base_rgb) + logit(np.asarray(plain, np.float64)))))
+    np.testing.assert_allclose(rgb, want, rtol=1e-4, atol=1e-6)
+    np.testing.assert_array_equal(sigma_given, base.apply({'params': params}, points, stats, directions)[0])
   # A residual head that outputs 0 renders the sources' mean colour.
   zero = jax.tree.map(np.asarray, params)
   zero['color_out'] = {'kernel': np.zeros_like(zero['color_out']['kernel']),
@@ -196,3 +206,16 @@ def test_with_context_appends_the_sampled_context():
   np.testing.assert_array_equal(got[:, :2], stats)
   np.testing.assert_allclose(got[:3, 2:], context[tuple(index.astype(int).T)], rtol=1e-5, atol=1e-6)
   np.testing.assert_allclose(got[3, 2:], 0.5 * (context[0, 1, 1] + context[1, 1, 1]), rtol=1e-5, atol=1e-6)
+
+
+def test_color_sharpness_is_checked_against_the_colour_mode():
+  nerf = ml_collections.ConfigDict(dict(color_sharpness=0.0, color_mode='mlp'))
+  assert gmlp_lib.color_sharpness(nerf) == 0.0
+  nerf.color_sharpness = 8
+  with pytest.raises(errors.ConfigError, match="color_mode='mlp' does not read"):
+    gmlp_lib.color_sharpness(nerf)
+  nerf.color_mode = 'residual'
+  assert gmlp_lib.color_sharpness(nerf) == 8.0
+  nerf.color_sharpness = -1.0
+  with pytest.raises(errors.ConfigError, match='must be >= 0'):
+    gmlp_lib.color_sharpness(nerf)

@@ -494,3 +494,76 @@ def test_trilinear_sample_zeros_by_hand():
   assert weights[1, 2, 0] == pytest.approx(0.75 * 0.5 * 0.25)
   assert weights[2, 3, 1] == pytest.approx(0.25 * 0.5 * 0.75)
   assert np.count_nonzero(weights) == 8 and weights.sum() == pytest.approx(1.0)
+
+
+# ------------------------------------------------------------------------------- direction_weighted_colors
+
+
+def _weighted_colors_naive(points, directions, images, world2cam, intrinsics, sharpness):
+  """Per point: the observed views' bilinear colours weighted by exp(k (cos - 1)), in float64."""
+  height, width = images.shape[1:3]
+  colors, counts = np.zeros((len(points), 3)), np.zeros(len(points))
+  for index in range(len(points)):
+    ray = directions[index] / np.linalg.norm(directions[index])
+    total, weights = np.zeros(3), 0.0
+    for view in range(len(images)):
+      uv, depth = _project_np(points[index:index + 1], world2cam[view], intrinsics[view])
+      u, v = uv[0]
+      if 0 <= u <= width - 1 and 0 <= v <= height - 1 and depth[0] > 0:
+        centre = -world2cam[view, :3, :3].T.astype(np.float64) @ world2cam[view, :3, 3]
+        seen = points[index] - centre
+        weight = np.exp(sharpness * (ray @ seen / np.linalg.norm(seen) - 1.0))
+        total += weight * _bilinear_np(images[view], u, v)
+        weights += weight
+        counts[index] += 1
+    if weights > 0:
+      colors[index] = total / weights
+  return colors, counts
+
+
+def test_direction_weighted_colors_by_hand():
+  # Camera 0 at the origin, camera 1 at x = +1, both looking down +z; f = 1, c = 0; constant colours per view.
+  intrinsics = np.broadcast_to(np.eye(3, dtype=np.float32), (2, 3, 3))
+  world2cam = np.broadcast_to(np.eye(4, dtype=np.float32), (2, 4, 4)).copy()
+  world2cam[1, 0, 3] = -1.0
+  images = np.zeros((2, 4, 6, 3), np.float32)
+  images[0], images[1] = 0.2, 0.6
+  points = np.array([[1.0, 1.0, 1.0],     # seen by both: from cam0 along (1, 1, 1), from cam1 along (0, 1, 1)
+                     [0.0, 0.0, -1.0]],   # behind both
+                    np.float32)
+  ray = np.array([1.0, 1.0, 1.0], np.float32)  # the rendered ray looks along camera 0's line of sight
+  cos1 = 2.0 / (np.sqrt(3.0) * np.sqrt(2.0))
+  for k in (0.0, 1.0, 7.0):
+    colors, count = lifting.direction_weighted_colors(points, ray, images, world2cam, intrinsics, k)
+    w0, w1 = 1.0, np.exp(k * (cos1 - 1.0))
+    np.testing.assert_allclose(colors[0], (0.2 * w0 + 0.6 * w1) / (w0 + w1), rtol=1e-6)
+    np.testing.assert_array_equal(colors[1], 0.0)
+    np.testing.assert_array_equal(count, [2, 0])
+  # k = 0 is the plain mean of view_statistics.
+  features = np.zeros((2, 4, 6, 1), np.float32)
+  stats, _ = lifting.view_statistics(points, images, features, world2cam, intrinsics, 1)
+  colors, _ = lifting.direction_weighted_colors(points, ray, images, world2cam, intrinsics, 0.0)
+  np.testing.assert_allclose(colors, stats[:, :3], rtol=1e-6)
+  # A sharpness far beyond float32's exp range keeps the best-aligned view's colour, finite.
+  colors, _ = lifting.direction_weighted_colors(points, ray, images, world2cam, intrinsics, 1e4)
+  np.testing.assert_allclose(colors[0], [0.2, 0.2, 0.2], rtol=1e-6)
+  with pytest.raises(ValueError, match='sharpness must be >= 0'):
+    lifting.direction_weighted_colors(points, ray, images, world2cam, intrinsics, -1.0)
+
+
+@pytest.mark.parametrize('remat', [True, False])
+def test_direction_weighted_colors_equal_naive_loop_and_gradient(remat):
+  _, world2cam, intrinsics, points = _scene(6, 24, 32, 1, 40, seed=7)
+  images = np.random.default_rng(8).uniform(size=(6, 24, 32, 3)).astype(np.float32)
+  directions = np.random.default_rng(9).normal(size=(40, 3)).astype(np.float32)
+  fn = jax.jit(lambda im: lifting.direction_weighted_colors(points, directions, im, world2cam, intrinsics, 6.0,
+                                                            remat=remat))
+  colors, count = fn(images)
+  want, want_count = _weighted_colors_naive(points, directions, images, world2cam, intrinsics, 6.0)
+  np.testing.assert_array_equal(count, want_count)
+  np.testing.assert_allclose(colors, want, rtol=1e-5, atol=1e-6)
+  assert (want_count == 0).sum() >= 3 and (want_count >= 2).sum() > 20
+  # The colours are linear in the images: the gradient of their sum is the weight of each view's samples.
+  check_grads(lambda im: fn(im)[0], (images,), order=1, modes=['rev'], atol=1e-2, rtol=1e-2)
+  grad = jax.grad(lambda im: jnp.sum(fn(im)[0]))(images)
+  np.testing.assert_allclose(np.sum(grad), 3 * (want_count > 0).sum(), rtol=1e-4)

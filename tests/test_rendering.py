@@ -530,3 +530,36 @@ def test_render_ray_variance_contrast_along_the_ray():
   with pytest.raises(ValueError, match='original'):
     rendering.render_ray(field_fn, origin, direction, t, images, features, world2cam, intrinsics, stride,
                          original_hw=(24, 32), contrast_radius=1)
+
+
+def test_render_ray_with_direction_weighted_colours():
+  """With color_sharpness the field gets a fourth argument, the sources' colours weighted by the ray's direction
+  (`lifting.direction_weighted_colors`, at each sample): a field that returns them renders their composite; with
+  fine samples, the composite over the merged, sorted samples."""
+  images, features, world2cam, intrinsics, stride = _sources()
+  origin = np.array([0.1, -0.2, -1.0], np.float32)
+  direction = np.array([0.05, 0.02, 1.0], np.float32)
+  t = np.linspace(0.5, 3.0, 17).astype(np.float32)
+
+  def field_fn(points, stats, ray_direction, base):
+    return 1.0 + points[:, 2], base + 0.0 * ray_direction
+
+  render = lambda ts, u=None: jax.jit(lambda: rendering.render_ray(
+      field_fn, origin, direction, ts, images, features, world2cam, intrinsics, stride, fine_u=u,
+      color_sharpness=20.0))()
+  out = render(t)
+  points = origin[None] + t[:, None] * direction[None]
+  colors, _ = lifting.direction_weighted_colors(points, direction, images, world2cam, intrinsics, 20.0)
+  stats, _ = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride)
+  assert np.abs(np.asarray(colors) - np.asarray(stats[:, :3])).max() > 0.05   # not the plain mean
+  rgb, depth, _ = _render_np(1.0 + np.asarray(points[:, 2], np.float64), np.asarray(colors, np.float64), t)
+  np.testing.assert_allclose(out['rgb'], rgb, rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(out['depth'], depth, rtol=1e-5)
+  fine_u = rendering.importance_grid(8)
+  fine = render(t, fine_u)
+  fine_t = rendering.sample_pdf(0.5 * (t[1:] + t[:-1]), out['weights'][1:-1], fine_u)
+  merged = render(np.sort(np.concatenate([t, np.asarray(fine_t)])))
+  np.testing.assert_allclose(fine['rgb'], merged['rgb'], rtol=1e-5, atol=1e-7)
+  with pytest.raises(ValueError, match='original'):
+    rendering.render_ray(field_fn, origin, direction, t, images, features, world2cam, intrinsics, stride,
+                         original_hw=(24, 32), color_sharpness=1.0)

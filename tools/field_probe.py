@@ -96,7 +96,8 @@ def main(argv):
                                   pooled(images, stride), batch['world2cam'], batch['intrinsics'], stride,
                                   n.min_views, n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
                                   spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays),
-                                  contrast_radius=n.contrast_radius)
+                                  contrast_radius=n.contrast_radius,
+                                  color_sharpness=gmlp_lib.color_sharpness(n))
       return sum(losses.photometric_loss(out[key], rays['rgb'], out['valid'], n.photometric_loss)
                  for key in ('rgb', 'coarse_rgb') if key in out)
 
@@ -113,7 +114,8 @@ def main(argv):
         n.near, n.far, n.n_samples, images, pooled(images, stride), batch['world2cam'], batch['intrinsics'],
         stride, n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
-        spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius)
+        spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius,
+        color_sharpness=gmlp_lib.color_sharpness(n))
 
   def evaluate(params, scenes):
     records = []

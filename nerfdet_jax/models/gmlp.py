@@ -83,13 +83,16 @@ class GeometryMLP(nn.Module):
                     bias_init=nn.initializers.zeros, name=name)
 
   @nn.compact
-  def __call__(self, points: Array, stats: Array, directions: Array | None = None) -> tuple[Array, Array | None]:
+  def __call__(self, points: Array, stats: Array, directions: Array | None = None,
+               base_rgb: Array | None = None) -> tuple[Array, Array | None]:
     """Field at points.
 
     Args:
       points: [N, 3] world metres (any leading shape [..., 3]).
       stats: [N, F] view statistics (`lifting.view_statistics`, F = 70 at the real sizes).
       directions: [N, 3] unnormalised ray directions (world frame), or None for density only.
+      base_rgb: [N, 3] the image-based colour that 'residual' corrects and 'mean' returns
+        (`lifting.direction_weighted_colors`), or None: the sources' plain mean colour, stats[..., :3].
 
     Returns:
       sigma: [N] >= 0 (per sample, no spacing).
@@ -114,7 +117,8 @@ class GeometryMLP(nn.Module):
     logits = self._dense(3, 'color_out')(color_hidden).astype(jnp.float32)
     if self.color_mode == 'mlp':
       return sigma, nn.sigmoid(logits)
-    mean = jnp.clip(stats[..., :3].astype(jnp.float32), 1e-3, 1.0 - 1e-3)
+    base = stats[..., :3] if base_rgb is None else base_rgb
+    mean = jnp.clip(base.astype(jnp.float32), 1e-3, 1.0 - 1e-3)
     if self.color_mode == 'residual':
       return sigma, nn.sigmoid(jnp.log(mean) - jnp.log1p(-mean) + logits)
     if self.color_mode == 'mean':
@@ -139,16 +143,28 @@ def variance_scales(nerf: ml_collections.ConfigDict) -> float | tuple[float, flo
   return nerf.variance_scale
 
 
+def color_sharpness(nerf: ml_collections.ConfigDict) -> float:
+  """`config.nerf.color_sharpness`, checked: >= 0, and > 0 only with a colour mode that reads the image-based
+  colour ('residual' or 'mean')."""
+  sharpness = float(nerf.color_sharpness)
+  if sharpness < 0:
+    raise errors.ConfigError(f'config.nerf.color_sharpness must be >= 0 (0: the plain mean colour), got {sharpness}.')
+  if sharpness > 0 and nerf.color_mode == 'mlp':
+    raise errors.ConfigError(f'config.nerf.color_sharpness={sharpness} weights the sources\' mean colour, which '
+                             "color_mode='mlp' does not read: use 'residual' or 'mean', or set it to 0.")
+  return sharpness
+
+
 def init_params(module: GeometryMLP, rng: jax.Array, stats_dim: int, with_color: bool) -> Any:
   """A fresh parameter tree of `module` for `stats_dim` statistics (`GeometryMLP.parameters`)."""
   return module.init(rng, stats_dim, with_color, method=GeometryMLP.parameters)['params']
 
 
 def field_fn(module: GeometryMLP, params: Any, points: Array, stats: Array,
-             direction: Array) -> tuple[Array, Array]:
+             direction: Array, base_rgb: Array | None = None) -> tuple[Array, Array]:
   """(sigma [N], rgb [N, 3]) at points [N, 3] with statistics [N, F], seen along one ray direction [3] (or one
-  per point, [N, 3])."""
-  return module.apply({'params': params}, points, stats, jnp.broadcast_to(direction, points.shape))
+  per point, [N, 3]); base_rgb [N, 3] as `GeometryMLP.__call__`."""
+  return module.apply({'params': params}, points, stats, jnp.broadcast_to(direction, points.shape), base_rgb)
 
 
 def density_fn(module: GeometryMLP, params: Any, points: Array, stats: Array) -> Array:

@@ -180,6 +180,10 @@ class NeRFDet(nn.Module):
         raise errors.ConfigError(
             f'config.nerf.contrast_radius={n.contrast_radius} reads the statistics of lifting.view_statistics; '
             'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
+      if gmlp_lib.color_sharpness(n) > 0 and original.ray_statistics:
+        raise errors.ConfigError(
+            f'config.nerf.color_sharpness={n.color_sharpness} weights the sources of lifting.view_statistics; '
+            'set it to 0 with config.model.original.ray_statistics.')
       # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
       if n.feature_channels > 0:
         mapping = nn.Dense(n.feature_channels, name='mapping')
@@ -323,7 +327,8 @@ class NeRFDet(nn.Module):
                                   variance_scale=gmlp_lib.variance_scales(n), spacing=n.alpha_spacing, fine_u=fine_u,
                                   original_hw=options['original_hw'],
                                   batch_depth_clamp=self.config.model.original.batch_depth_clamp,
-                                  contrast_radius=n.contrast_radius)
+                                  contrast_radius=n.contrast_radius,
+                                  color_sharpness=gmlp_lib.color_sharpness(n))
       valid = out['valid']
       if use_depth:
         valid = valid & (rays['depth'] > 0)
