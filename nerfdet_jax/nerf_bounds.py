@@ -5,7 +5,9 @@ For one held-out target view and its source views, without any learning:
   true_depth      each target pixel takes the mean colour of the sources at its TRUE surface point (the pixel
                   lifted with the target's depth map): what a perfect density field would render from the mean
                   colour (occlusion in the sources aside). Pixels seen by fewer than `min_views` sources keep the
-                  image mean.
+                  image mean. With a colour sharpness k > 0 (`config.nerf.color_sharpness`) also
+                  true_depth_weighted: the sources' colours there weighted by how close they look along the
+                  target's ray (`lifting.direction_weighted_colors`), the image-based colour the rays then get.
   min_variance    along each ray (the rendering's deterministic samples), the sample whose colour varies least
                   across the sources that see it, and its mean colour: a hand-made "density" from the
                   consistency cue alone. Its depth is scored too.
@@ -55,13 +57,22 @@ def colour_statistics(points: jax.Array, images: jax.Array, world2cam: jax.Array
   return jax.lax.map(one, points, batch_size=chunk)
 
 
-@jax.jit
-def _true_depth_colours(pixels, depth, target_intrinsics, target_world2cam, images, world2cam, intrinsics):
+def _true_depth_colours(pixels, depth, target_intrinsics, target_world2cam, images, world2cam, intrinsics,
+                        sharpness):
   cam2world = geometry.invert_rigid(target_world2cam)
   origins, directions = geometry.pixel_rays(pixels, target_intrinsics, cam2world)
   points = origins + depth[:, None] * directions
   mean, _, n_views = colour_statistics(points, images, world2cam, intrinsics)
-  return mean, n_views
+  weighted = mean
+  if sharpness > 0:
+    weighted = jax.lax.map(
+        lambda chunk: lifting.direction_weighted_colors(chunk[0], chunk[1], images, world2cam, intrinsics,
+                                                        sharpness, remat=False)[0],
+        (points.reshape(-1, 1, 3), directions.reshape(-1, 1, 3)), batch_size=8192).reshape(-1, 3)
+  return mean, weighted, n_views
+
+
+_true_depth_colours = jax.jit(_true_depth_colours, static_argnames=('sharpness',))
 
 
 def _min_variance_colours(pixels, target_intrinsics, target_world2cam, images, world2cam, intrinsics, near, far,
@@ -84,7 +95,8 @@ _min_variance_colours = jax.jit(_min_variance_colours, static_argnames=('near', 
 
 def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intrinsics: np.ndarray,
                 target_world2cam: np.ndarray, images: np.ndarray, world2cam: np.ndarray, intrinsics: np.ndarray, *,
-                near: float, far: float, n_samples: int, margin: int, min_views: int = 2) -> dict[str, float]:
+                near: float, far: float, n_samples: int, margin: int, min_views: int = 2,
+                color_sharpness: float = 0.0) -> dict[str, float]:
   """The three references for one target view (module docstring).
 
   Args:
@@ -93,9 +105,11 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     images: [V, H, W, 3] uint8 RGB sources; world2cam [V, 4, 4]; intrinsics [V, 3, 3].
     near, far, n_samples: the deterministic samples of the rendering; margin: the crop at each border.
     min_views: sources a point needs to count as observed.
+    color_sharpness: > 0: also the true_depth_weighted reference (module docstring).
 
   Returns:
-    dict with {true_depth, min_variance, constant}_{psnr, ssim}, true_depth_seen (share of pixels seen by
+    dict with {true_depth, min_variance, constant}_{psnr, ssim} (and true_depth_weighted_{psnr, ssim} with
+    color_sharpness > 0), true_depth_seen (share of pixels seen by
     >= min_views sources at their surface), min_variance_depth_rmse / _delta_1_25 / _within_0.3m (where the
     target has depth), foreground_share (`metrics.foreground_pixels` among those) and min_variance_{foreground,
     background}_{within_0.3m, rmse, delta_1_25} (the same on either side; nan for a side without pixels).
@@ -136,11 +150,15 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
       out[f'min_variance_{side}_within_0.3m'] = (float(np.mean(np.abs(t_best - depth)[mask] < 0.3))
                                                  if np.any(mask) else float('nan'))
     out.update({f'min_variance_{key}': value for key, value in metrics.depth_metrics_by_side(t_best, depth).items()})
-    mean, n_views = jax.device_get(_true_depth_colours(
+    mean, weighted, n_views = jax.device_get(_true_depth_colours(
         pixels, jnp.asarray(depth.reshape(-1)), target_intrinsics, target_world2cam, sources, world2cam,
-        intrinsics))
+        intrinsics, sharpness=float(color_sharpness)))
     seen = (np.asarray(n_views) >= min_views) & has.reshape(-1)
     true_colour = np.where(seen[:, None], mean, image_mean).reshape(shape)
     out['true_depth_psnr'], out['true_depth_ssim'] = metrics.psnr(true_colour, gt), metrics.ssim(true_colour, gt)
+    if color_sharpness > 0:
+      weighted = np.where(seen[:, None], weighted, image_mean).reshape(shape)
+      out['true_depth_weighted_psnr'] = metrics.psnr(weighted, gt)
+      out['true_depth_weighted_ssim'] = metrics.ssim(weighted, gt)
     out['true_depth_seen'] = float(np.mean(seen))
   return {k: float(v) for k, v in out.items()}

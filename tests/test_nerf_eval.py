@@ -97,6 +97,15 @@ def test_view_bounds_on_a_generated_room():
   assert held['min_variance_psnr'] > held['constant_psnr'] + 2
   assert 0.5 < held['true_depth_seen'] <= 1.0
   assert 0 < held['min_variance_depth_within_0.3m'] <= 1.0
+  assert 'true_depth_weighted_psnr' not in held
+  # The sources weighted by their direction: a vanishing sharpness is the plain mean, a finite one another colour.
+  flat = nerf_bounds.view_bounds(images[5], depth[5], intrinsics[5], world2cam[5], images[sources],
+                                 world2cam[sources], intrinsics[sources], color_sharpness=1e-6, **kwargs)
+  assert flat['true_depth_weighted_psnr'] == pytest.approx(held['true_depth_psnr'], abs=1e-3)
+  sharp = nerf_bounds.view_bounds(images[5], depth[5], intrinsics[5], world2cam[5], images[sources],
+                                  world2cam[sources], intrinsics[sources], color_sharpness=10.0, **kwargs)
+  assert abs(sharp['true_depth_weighted_psnr'] - held['true_depth_psnr']) > 0.01
+  assert sharp['true_depth_psnr'] == held['true_depth_psnr']
   # View 5 has nothing before the walls: no foreground share to score.
   assert held['foreground_share'] == 0 and np.isnan(held['min_variance_foreground_within_0.3m'])
   assert np.isnan(held['min_variance_foreground_rmse']) and np.isnan(held['min_variance_foreground_delta_1_25'])

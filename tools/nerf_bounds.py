@@ -52,7 +52,7 @@ def main(argv):
           scene['target_world2cam'][view], scene['images'][keep], scene['world2cam'][keep],
           scene['intrinsics'][keep], near=n.near, far=n.far,
           n_samples=_SAMPLES.value or n.n_samples, margin=n.margin,
-          min_views=n.min_views)
+          min_views=n.min_views, color_sharpness=float(n.color_sharpness))
       record = {'scene_id': str(scene['scene_id']), 'view': view, **{k: round(v, 4) for k, v in record.items()}}
       print(json.dumps(record), flush=True)
       records.append(record)
