@@ -245,6 +245,9 @@ def base_config() -> ml_collections.ConfigDict:
   e.nvs_nearest_sources = 50            # the paper: 50 source views
   e.nvs_samples = 0                     # samples per ray when rendering whole views (0: nerf.n_samples, as in
                                         # training; with nerf.alpha_spacing the field's alpha follows the spacing)
+  e.nvs_color_sharpness = -1.0          # the rays' colour sharpness when rendering whole views (< 0:
+                                        # nerf.color_sharpness, as in training; any checkpoint can render with
+                                        # another, e.g. one trained with the plain mean)
   e.visualize = 0                       # scenes drawn with --visualize
   e.center_grid = 'none'                # 'none' | 'cameras' | 'depth': place the grid on a custom capture
   e.visualize_views = 3                 # source views (evenly spread) drawn with boxes per pictured scene

@@ -26,12 +26,13 @@ NVS_PROTOCOLS = ('heldout', 'nearest')
 def make_render_fn(config: ml_collections.ConfigDict, model):
   """Jitted `(variables, scene_batch, target_index) -> dict(rgb [H, W, 3], depth [H, W], median_depth, opacity,
   valid)` that renders one held-out target view of ONE scene (batch with a leading axis of 1) with deterministic
-  samples (config.eval.nvs_samples per ray, or config.nerf.n_samples when 0), in chunks of config.nerf.render_chunk
-  rays."""
+  samples (config.eval.nvs_samples per ray, or config.nerf.n_samples when 0) and the colour sharpness of
+  `render_color_sharpness`, in chunks of config.nerf.render_chunk rays."""
   n = config.nerf
   n_samples = int(config.eval.nvs_samples) or n.n_samples
   if n_samples < 2:
     raise errors.ConfigError(f'config.eval.nvs_samples must be 0 (nerf.n_samples) or >= 2, got {n_samples}.')
+  sharpness = render_color_sharpness(config)
 
   def render(variables, batch, target_index):
     outputs = model.apply(variables, batch, train=False, render=False, return_fields=True)
@@ -45,9 +46,18 @@ def make_render_fn(config: ml_collections.ConfigDict, model):
         config.model.feature_stride, chunk=n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
         spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius,
-        color_sharpness=gmlp_lib.color_sharpness(n), **nerfdet.ray_options(config))
+        color_sharpness=sharpness, **nerfdet.ray_options(config))
 
   return jax.jit(render)
+
+
+def render_color_sharpness(config: ml_collections.ConfigDict) -> float:
+  """The colour sharpness whole views are rendered with: config.eval.nvs_color_sharpness, or
+  config.nerf.color_sharpness (training's) when it is < 0; checked as `models.gmlp.color_sharpness`."""
+  value = float(config.eval.nvs_color_sharpness)
+  if value < 0:
+    return gmlp_lib.color_sharpness(config.nerf)
+  return gmlp_lib.color_sharpness(config.nerf, value, 'config.eval.nvs_color_sharpness')
 
 
 def render_novel_views(config, model, variables, host_batch, out_dir, render=None) -> list[dict]:

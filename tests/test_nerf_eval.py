@@ -221,6 +221,31 @@ def test_novel_views_render_with_the_evaluation_sample_count(tiny):
     rendered(1)
 
 
+def test_novel_views_render_with_the_evaluation_colour_sharpness(tiny):
+  """config.eval.nvs_color_sharpness renders whole views with another colour sharpness than training's (< 0: the
+  same): the colours change, the depth does not (the density never reads the weighted colour)."""
+  model = train_lib.create_model(tiny)
+  variables = train_lib.init_variables(tiny, model)
+  example = next(iter(pipeline.novel_view_examples(tiny, 'validation', 1, 3)))[0]
+  batch = {k: jnp.asarray(np.asarray(v)[None]) for k, v in example.items() if k != 'scene_id'}
+
+  def rendered(sharpness, **overrides):
+    config = config_utils.load_config('configs/synthetic.py:tiny', {
+        'data.root': tiny.data.root, 'data.data_dir': tiny.data.data_dir, 'eval.nvs_color_sharpness': sharpness,
+        **overrides})
+    return jax.device_get(novel_views.make_render_fn(config, model)(variables, batch, 0))
+
+  default, plain, sharp = rendered(-1.0), rendered(0.0), rendered(50.0)
+  np.testing.assert_array_equal(plain['rgb'], default['rgb'])
+  assert np.abs(sharp['rgb'] - default['rgb']).max() > 0.01
+  np.testing.assert_array_equal(sharp['depth'], default['depth'])
+  # Training's sharpness is what < 0 renders with.
+  trained = rendered(-1.0, **{'nerf.color_sharpness': 50.0})
+  np.testing.assert_allclose(trained['rgb'], sharp['rgb'], rtol=1e-6)
+  with pytest.raises(errors.ConfigError, match='config.eval.nvs_color_sharpness=50.0 weights'):
+    rendered(50.0, **{'nerf.color_mode': 'mlp'})
+
+
 def test_second_evaluation_compiles_nothing(tiny, tmp_path):
   """The training loop keeps one Evaluator: its second call (new parameter values, same shapes) runs the programs
   compiled by the first, with detection, held-out views and the nearest-sources protocol all on."""

@@ -143,15 +143,16 @@ def variance_scales(nerf: ml_collections.ConfigDict) -> float | tuple[float, flo
   return nerf.variance_scale
 
 
-def color_sharpness(nerf: ml_collections.ConfigDict) -> float:
-  """`config.nerf.color_sharpness`, checked: >= 0, and > 0 only with a colour mode that reads the image-based
-  colour ('residual' or 'mean')."""
-  sharpness = float(nerf.color_sharpness)
+def color_sharpness(nerf: ml_collections.ConfigDict, value: float | None = None,
+                    field: str = 'config.nerf.color_sharpness') -> float:
+  """`config.nerf.color_sharpness` (or `value`, read from `field`), checked: >= 0, and > 0 only with a colour
+  mode that reads the image-based colour ('residual' or 'mean')."""
+  sharpness = float(nerf.color_sharpness if value is None else value)
   if sharpness < 0:
-    raise errors.ConfigError(f'config.nerf.color_sharpness must be >= 0 (0: the plain mean colour), got {sharpness}.')
+    raise errors.ConfigError(f'{field} must be >= 0 (0: the plain mean colour), got {sharpness}.')
   if sharpness > 0 and nerf.color_mode == 'mlp':
-    raise errors.ConfigError(f'config.nerf.color_sharpness={sharpness} weights the sources\' mean colour, which '
-                             "color_mode='mlp' does not read: use 'residual' or 'mean', or set it to 0.")
+    raise errors.ConfigError(f'{field}={sharpness} weights the sources\' mean colour, which '
+                             "config.nerf.color_mode='mlp' does not read: use 'residual' or 'mean', or set it to 0.")
   return sharpness
 
 
