@@ -7,7 +7,10 @@ For one held-out target view and its source views, without any learning:
                   colour (occlusion in the sources aside). Pixels seen by fewer than `min_views` sources keep the
                   image mean. With a colour sharpness k > 0 (`config.nerf.color_sharpness`) also
                   true_depth_weighted: the sources' colours there weighted by how close they look along the
-                  target's ray (`lifting.direction_weighted_colors`), the image-based colour the rays then get.
+                  target's ray (`lifting.direction_weighted_colors`), the image-based colour the rays then get;
+                  and, to show what the weighting gives without a geometry, the same weighted colours at the
+                  lowest-variance sample (min_variance_weighted) and on a plane: every pixel at the median of
+                  the target's true depths (plane_weighted).
   min_variance    along each ray (the rendering's deterministic samples), the sample whose colour varies least
                   across the sources that see it, and its mean colour: a hand-made "density" from the
                   consistency cue alone. Its depth is scored too.
@@ -57,6 +60,14 @@ def colour_statistics(points: jax.Array, images: jax.Array, world2cam: jax.Array
   return jax.lax.map(one, points, batch_size=chunk)
 
 
+def _weighted_colours(points, directions, images, world2cam, intrinsics, sharpness):
+  """`lifting.direction_weighted_colors` at points [N, 3] seen along directions [N, 3], in chunks."""
+  return jax.lax.map(
+      lambda chunk: lifting.direction_weighted_colors(chunk[0], chunk[1], images, world2cam, intrinsics,
+                                                      sharpness, remat=False)[0],
+      (points.reshape(-1, 1, 3), directions.reshape(-1, 1, 3)), batch_size=8192).reshape(-1, 3)
+
+
 def _true_depth_colours(pixels, depth, target_intrinsics, target_world2cam, images, world2cam, intrinsics,
                         sharpness):
   cam2world = geometry.invert_rigid(target_world2cam)
@@ -65,11 +76,22 @@ def _true_depth_colours(pixels, depth, target_intrinsics, target_world2cam, imag
   mean, _, n_views = colour_statistics(points, images, world2cam, intrinsics)
   weighted = mean
   if sharpness > 0:
-    weighted = jax.lax.map(
-        lambda chunk: lifting.direction_weighted_colors(chunk[0], chunk[1], images, world2cam, intrinsics,
-                                                        sharpness, remat=False)[0],
-        (points.reshape(-1, 1, 3), directions.reshape(-1, 1, 3)), batch_size=8192).reshape(-1, 3)
+    weighted = _weighted_colours(points, directions, images, world2cam, intrinsics, sharpness)
   return mean, weighted, n_views
+
+
+def _weighted_colours_at(pixels, depth, target_intrinsics, target_world2cam, images, world2cam, intrinsics,
+                         sharpness):
+  """The weighted colours and observing sources of the target pixels lifted to the camera depths `depth` [N]."""
+  cam2world = geometry.invert_rigid(target_world2cam)
+  origins, directions = geometry.pixel_rays(pixels, target_intrinsics, cam2world)
+  points = origins + depth[:, None] * directions
+  colours = _weighted_colours(points, directions, images, world2cam, intrinsics, sharpness)
+  _, _, n_views = colour_statistics(points, images, world2cam, intrinsics)
+  return colours, n_views
+
+
+_weighted_colours_at = jax.jit(_weighted_colours_at, static_argnames=('sharpness',))
 
 
 _true_depth_colours = jax.jit(_true_depth_colours, static_argnames=('sharpness',))
@@ -108,8 +130,8 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     color_sharpness: > 0: also the true_depth_weighted reference (module docstring).
 
   Returns:
-    dict with {true_depth, min_variance, constant}_{psnr, ssim} (and true_depth_weighted_{psnr, ssim} with
-    color_sharpness > 0), true_depth_seen (share of pixels seen by
+    dict with {true_depth, min_variance, constant}_{psnr, ssim} (and {true_depth, min_variance, plane}_weighted_{psnr,
+    ssim} with color_sharpness > 0), true_depth_seen (share of pixels seen by
     >= min_views sources at their surface), min_variance_depth_rmse / _delta_1_25 / _within_0.3m (where the
     target has depth), foreground_share (`metrics.foreground_pixels` among those) and min_variance_{foreground,
     background}_{within_0.3m, rmse, delta_1_25} (the same on either side; nan for a side without pixels).
@@ -136,6 +158,13 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
       far=float(far), n_samples=int(n_samples), min_views=int(min_views)))
   colour = np.where(found[:, None], colour, image_mean).reshape(shape)
   out['min_variance_psnr'], out['min_variance_ssim'] = metrics.psnr(colour, gt), metrics.ssim(colour, gt)
+  if color_sharpness > 0:
+    weighted, _ = jax.device_get(_weighted_colours_at(
+        pixels, jnp.asarray(t_best, jnp.float32), target_intrinsics, target_world2cam, sources, world2cam,
+        intrinsics, sharpness=float(color_sharpness)))
+    weighted = np.where(found[:, None], weighted, image_mean).reshape(shape)
+    out['min_variance_weighted_psnr'] = metrics.psnr(weighted, gt)
+    out['min_variance_weighted_ssim'] = metrics.ssim(weighted, gt)
 
   if np.any(depth > 0):
     t_best = np.asarray(t_best).reshape(depth.shape)
@@ -160,5 +189,12 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
       weighted = np.where(seen[:, None], weighted, image_mean).reshape(shape)
       out['true_depth_weighted_psnr'] = metrics.psnr(weighted, gt)
       out['true_depth_weighted_ssim'] = metrics.ssim(weighted, gt)
+      plane = np.full(pixels.shape[0], np.median(depth[has]), np.float32)
+      weighted, n_plane = jax.device_get(_weighted_colours_at(
+          pixels, jnp.asarray(plane), target_intrinsics, target_world2cam, sources, world2cam, intrinsics,
+          sharpness=float(color_sharpness)))
+      weighted = np.where((np.asarray(n_plane) >= min_views)[:, None], weighted, image_mean).reshape(shape)
+      out['plane_weighted_psnr'] = metrics.psnr(weighted, gt)
+      out['plane_weighted_ssim'] = metrics.ssim(weighted, gt)
     out['true_depth_seen'] = float(np.mean(seen))
   return {k: float(v) for k, v in out.items()}

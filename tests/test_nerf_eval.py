@@ -106,6 +106,12 @@ def test_view_bounds_on_a_generated_room():
                                   world2cam[sources], intrinsics[sources], color_sharpness=10.0, **kwargs)
   assert abs(sharp['true_depth_weighted_psnr'] - held['true_depth_psnr']) > 0.01
   assert sharp['true_depth_psnr'] == held['true_depth_psnr']
+  # Without the true geometry (the lowest-variance sample, a plane at the median depth) the weighted colours beat
+  # a blur and stay under those at the true surface; with a vanishing sharpness, at the lowest-variance sample,
+  # they are that bound's own mean colour.
+  assert held['constant_psnr'] < sharp['plane_weighted_psnr'] < sharp['true_depth_weighted_psnr']
+  assert sharp['min_variance_weighted_psnr'] < sharp['true_depth_weighted_psnr']
+  assert flat['min_variance_weighted_psnr'] == pytest.approx(held['min_variance_psnr'], abs=1e-3)
   # View 5 has nothing before the walls: no foreground share to score.
   assert held['foreground_share'] == 0 and np.isnan(held['min_variance_foreground_within_0.3m'])
   assert np.isnan(held['min_variance_foreground_rmse']) and np.isnan(held['min_variance_foreground_delta_1_25'])
