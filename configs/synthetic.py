@@ -2,6 +2,7 @@
 
 Train + evaluate:  python train.py                    (this config, workdir runs/synthetic)
                    python train.py --config=configs/synthetic.py:baseline   (no NeRF branch, same budget)
+                   python train.py --config=configs/synthetic.py:per_point  (the previous default's NeRF branch)
 Tests:             --config=configs/synthetic.py:tiny  (a few seconds a step)
 Evaluate:          python eval.py --ckpt=runs/synthetic
 
@@ -69,6 +70,15 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # L1 in metres drowns the summed squared colour error: 23.5 dB on the held-out views at seed 0 against 25.3 dB
   # at 0.1, the held-out depth 0.37 against 0.41 m, both measured with the squared error; docs/nerf_branch.md).
   apply_common_variant(c, 'nerf_learns')
+  # On top of it, measured here over three seeds (README "Results", docs/nerf_branch.md): the density's spatial
+  # context (16 channels, `:context`) and the NeRF branch's parameters at 3x the learning rate (sharper views and
+  # closer depth than the per-point field at one rate at every seed, the detector level), and whole views rendered
+  # with the sources weighted by how close they look along each ray (k = 1000: the nearest ones; the density and
+  # the depth do not read it, the views gain 2 dB and 0.06 SSIM). Training keeps the plain mean colour
+  # (nerf.color_sharpness = 0): trained with k = 100 the held-out depth ends 0.05 m further off.
+  apply_common_variant(c, 'context')
+  c.optim.nerf_lr_mult = 3.0
+  c.eval.nvs_color_sharpness = 1000.0
 
   h.nms_pre = 500
   h.max_outputs = 200
@@ -83,7 +93,16 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.eval.nvs_novel_views = 4            # the 'nearest' protocol on 40-frame rooms: 4 novel views x 20 sources
   c.eval.nvs_nearest_sources = 20
 
-  return apply_variants(c, arg, 'configs/synthetic.py', {'tiny': _tiny, 'oriented': _oriented})
+  return apply_variants(c, arg, 'configs/synthetic.py', {'tiny': _tiny, 'oriented': _oriented,
+                                                         'per_point': _per_point})
+
+
+def _per_point(c: ml_collections.ConfigDict) -> None:
+  """The previous default's NeRF branch: the per-point field (no spatial context), one learning rate, whole views
+  rendered with the sources' plain mean colour (the README's rows of the previous default)."""
+  c.nerf.context_channels = 0
+  c.optim.nerf_lr_mult = 1.0
+  c.eval.nvs_color_sharpness = -1.0
 
 
 def _oriented(c: ml_collections.ConfigDict) -> None:
@@ -116,6 +135,9 @@ def _tiny(c: ml_collections.ConfigDict) -> None:
   m.n_voxels = (16, 16, 8)
   m.voxel_size = (0.4, 0.4, 0.4)
   m.neck_channels = 16
+  # The per-point field at one learning rate, rendered with the plain mean colour (the tests of the context, the
+  # NeRF rate and the colour sharpness turn them on where they test them).
+  _per_point(c)
   n.feature_channels = 8
   n.mlp_width = 32
   n.color_width = 16

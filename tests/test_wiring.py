@@ -478,11 +478,20 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   assert learns.model.opacity_floor == default.model.opacity_floor == 0.5
   assert _tiny(root, 'nerf_original').model.opacity_floor == 0.0
   assert config_utils.load_config('configs/scannet.py').model.opacity_floor == 0.0
-  # The density's spatial context is off in every shipped config, `context` turns it on (with `depth` too) and
-  # `nerf_original` off.
-  depth_context = config_utils.load_config('configs/synthetic.py:depth,context')
-  assert depth_context.nerf.context_channels == 16 and depth_context.nerf.depth_supervision
-  assert config_utils.load_config('configs/synthetic.py:context,nerf_original').nerf.context_channels == 0
+  # The synthetic default has the density's spatial context, the NeRF rate x 3 and the sharp rendering colour
+  # (so has `depth`, which adds the depth loss); the tiny config and ScanNet's have none of them, `context` turns
+  # the context on anywhere and `nerf_original` all three off.
+  synthetic_default = config_utils.load_config('configs/synthetic.py:depth')
+  assert synthetic_default.nerf.context_channels == 16 and synthetic_default.nerf.depth_supervision
+  assert (synthetic_default.optim.nerf_lr_mult, synthetic_default.eval.nvs_color_sharpness) == (3.0, 1000.0)
+  assert synthetic_default.nerf.color_sharpness == 0.0
+  original_branch = config_utils.load_config('configs/synthetic.py:nerf_original')
+  assert (original_branch.nerf.context_channels, original_branch.optim.nerf_lr_mult,
+          original_branch.eval.nvs_color_sharpness) == (0, 1.0, -1.0)
+  assert (default.optim.nerf_lr_mult, default.eval.nvs_color_sharpness) == (1.0, -1.0)
+  per_point = config_utils.load_config('configs/synthetic.py:depth,per_point')
+  assert (per_point.nerf.context_channels, per_point.optim.nerf_lr_mult, per_point.eval.nvs_color_sharpness,
+          per_point.nerf.depth_supervision) == (0, 1.0, -1.0, True)
   with_context = _tiny(root, **{'nerf.context_channels': 8})
   with with_context.unlocked():
     config_defaults.apply_common_variant(with_context, 'nerf_original')
@@ -491,7 +500,7 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   # An unknown name is refused with every known one listed: the common variants and the file's own.
   with pytest.raises(errors.ConfigError, match="Unknown variant 'tinny'") as refused:
     config_utils.load_config('configs/synthetic.py:tinny')
-  for name in (*config_defaults.COMMON_VARIANTS, 'tiny'):
+  for name in (*config_defaults.COMMON_VARIANTS, 'tiny', 'per_point'):
     assert name in str(refused.value), name
 
 
