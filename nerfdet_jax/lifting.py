@@ -130,6 +130,14 @@ def bilinear_sample(image: Array, uv: Array) -> Array:
 VarianceScale = float | tuple[float, float]
 
 
+def _observe(points: Array, world2cam: Array, intrinsics: Array, height: int, width: int) -> tuple[Array, Array]:
+  """Pixel coordinates [N, 2] of points [N, 3] in one view and whether the view observes each one: inside the image
+  (0 <= u <= W - 1, 0 <= v <= H - 1, at image resolution) and in front of the camera (the statistics' rule)."""
+  uv, depth = geometry.project_points(points, world2cam, intrinsics)
+  u, v = uv[:, 0], uv[:, 1]
+  return uv, (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (depth > 0)
+
+
 def view_statistics(points: Array, images: Array, features: Array, world2cam: Array, intrinsics: Array,
                     feature_stride: float, *, variance_scale: VarianceScale = 1.0,
                     remat: bool = True) -> tuple[Array, Array]:
@@ -188,9 +196,7 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
   def body(carry, view):
     value_sum, square_sum, count = carry
     view_image, view_features, view_world2cam, view_intrinsics = view
-    uv, depth = geometry.project_points(points, view_world2cam, view_intrinsics)
-    u, v = uv[:, 0], uv[:, 1]
-    observed = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (depth > 0)
+    uv, observed = _observe(points, view_world2cam, view_intrinsics, height, width)
     values = jnp.concatenate([bilinear_sample(view_image, uv),
                               bilinear_sample(view_features, uv * inv_stride)], axis=-1)
     centred = jnp.where(observed[:, None], values - shift, 0.0)
@@ -256,9 +262,7 @@ def direction_weighted_colors(points: Array, directions: Array, images: Array, w
   def body(carry, view):
     color_sum, weight_sum, top, count = carry
     view_image, view_world2cam, view_intrinsics, centre = view
-    uv, depth = geometry.project_points(points, view_world2cam, view_intrinsics)
-    u, v = uv[:, 0], uv[:, 1]
-    observed = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (depth > 0)
+    uv, observed = _observe(points, view_world2cam, view_intrinsics, height, width)
     seen_from = points - centre
     seen_from = seen_from / jnp.maximum(jnp.linalg.norm(seen_from, axis=-1, keepdims=True), 1e-12)
     score = jnp.where(observed, sharpness * (jnp.sum(rays * seen_from, axis=-1) - 1.0), top)
