@@ -75,7 +75,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # closer depth than the per-point field at one rate at every seed, the detector level), and whole views rendered
   # with the sources weighted by how close they look along each ray (k = 1000: the nearest ones; the density and
   # the depth do not read it, the views gain 2 dB and 0.06 SSIM). Training keeps the plain mean colour
-  # (nerf.color_sharpness = 0): trained with k = 100 the held-out depth ends 0.05 m further off.
+  # (nerf.color_sharpness = 0): trained with k = 100 (one seed) the held-out depth was 0.05-0.09 m further off at
+  # epochs 4 and 8 and 0.01 m at the end, the views 0.1 dB lower.
   apply_common_variant(c, 'context')
   c.optim.nerf_lr_mult = 3.0
   c.eval.nvs_color_sharpness = 1000.0
