@@ -5,7 +5,7 @@ For one held-out target view and its source views, without any learning:
   true_depth      each target pixel takes the mean colour of the sources at its TRUE surface point (the pixel
                   lifted with the target's depth map): what a perfect density field would render from the mean
                   colour (occlusion in the sources aside). Pixels seen by fewer than `min_views` sources keep the
-                  image mean. With a colour sharpness k > 0 (`config.nerf.color_sharpness`) also
+                  image mean. With a colour sharpness k > 0 (the one views are rendered with) also
                   true_depth_weighted: the sources' colours there weighted by how close they look along the
                   target's ray (`lifting.direction_weighted_colors`), the image-based colour the rays then get;
                   and, to show what the weighting gives without a geometry, the same weighted colours at the
@@ -60,41 +60,30 @@ def colour_statistics(points: jax.Array, images: jax.Array, world2cam: jax.Array
   return jax.lax.map(one, points, batch_size=chunk)
 
 
-def _weighted_colours(points, directions, images, world2cam, intrinsics, sharpness):
-  """`lifting.direction_weighted_colors` at points [N, 3] seen along directions [N, 3], in chunks."""
-  return jax.lax.map(
-      lambda chunk: lifting.direction_weighted_colors(chunk[0], chunk[1], images, world2cam, intrinsics,
-                                                      sharpness, remat=False)[0],
-      (points.reshape(-1, 1, 3), directions.reshape(-1, 1, 3)), batch_size=8192).reshape(-1, 3)
-
-
-def _true_depth_colours(pixels, depth, target_intrinsics, target_world2cam, images, world2cam, intrinsics,
-                        sharpness):
+@jax.jit
+def _true_depth_colours(pixels, depth, target_intrinsics, target_world2cam, images, world2cam, intrinsics):
   cam2world = geometry.invert_rigid(target_world2cam)
   origins, directions = geometry.pixel_rays(pixels, target_intrinsics, cam2world)
   points = origins + depth[:, None] * directions
   mean, _, n_views = colour_statistics(points, images, world2cam, intrinsics)
-  weighted = mean
-  if sharpness > 0:
-    weighted = _weighted_colours(points, directions, images, world2cam, intrinsics, sharpness)
-  return mean, weighted, n_views
+  return mean, n_views
 
 
 def _weighted_colours_at(pixels, depth, target_intrinsics, target_world2cam, images, world2cam, intrinsics,
                          sharpness):
-  """The weighted colours and observing sources of the target pixels lifted to the camera depths `depth` [N]."""
+  """`lifting.direction_weighted_colors` of the target pixels lifted to the camera depths `depth` [N], seen along
+  their rays, in chunks: colours [N, 3] and the sources that observe each point [N]."""
   cam2world = geometry.invert_rigid(target_world2cam)
   origins, directions = geometry.pixel_rays(pixels, target_intrinsics, cam2world)
   points = origins + depth[:, None] * directions
-  colours = _weighted_colours(points, directions, images, world2cam, intrinsics, sharpness)
-  _, _, n_views = colour_statistics(points, images, world2cam, intrinsics)
-  return colours, n_views
+  colours, n_views = jax.lax.map(
+      lambda chunk: lifting.direction_weighted_colors(chunk[0], chunk[1], images, world2cam, intrinsics,
+                                                      sharpness, remat=False),
+      (points.reshape(-1, 1, 3), directions.reshape(-1, 1, 3)), batch_size=8192)
+  return colours.reshape(-1, 3), n_views.reshape(-1)
 
 
 _weighted_colours_at = jax.jit(_weighted_colours_at, static_argnames=('sharpness',))
-
-
-_true_depth_colours = jax.jit(_true_depth_colours, static_argnames=('sharpness',))
 
 
 def _min_variance_colours(pixels, target_intrinsics, target_world2cam, images, world2cam, intrinsics, near, far,
@@ -127,7 +116,7 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     images: [V, H, W, 3] uint8 RGB sources; world2cam [V, 4, 4]; intrinsics [V, 3, 3].
     near, far, n_samples: the deterministic samples of the rendering; margin: the crop at each border.
     min_views: sources a point needs to count as observed.
-    color_sharpness: > 0: also the true_depth_weighted reference (module docstring).
+    color_sharpness: > 0: also the weighted references (module docstring).
 
   Returns:
     dict with {true_depth, min_variance, constant}_{psnr, ssim} (and {true_depth, min_variance, plane}_weighted_{psnr,
@@ -179,13 +168,16 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
       out[f'min_variance_{side}_within_0.3m'] = (float(np.mean(np.abs(t_best - depth)[mask] < 0.3))
                                                  if np.any(mask) else float('nan'))
     out.update({f'min_variance_{key}': value for key, value in metrics.depth_metrics_by_side(t_best, depth).items()})
-    mean, weighted, n_views = jax.device_get(_true_depth_colours(
+    mean, n_views = jax.device_get(_true_depth_colours(
         pixels, jnp.asarray(depth.reshape(-1)), target_intrinsics, target_world2cam, sources, world2cam,
-        intrinsics, sharpness=float(color_sharpness)))
+        intrinsics))
     seen = (np.asarray(n_views) >= min_views) & has.reshape(-1)
     true_colour = np.where(seen[:, None], mean, image_mean).reshape(shape)
     out['true_depth_psnr'], out['true_depth_ssim'] = metrics.psnr(true_colour, gt), metrics.ssim(true_colour, gt)
     if color_sharpness > 0:
+      weighted, _ = jax.device_get(_weighted_colours_at(
+          pixels, jnp.asarray(depth.reshape(-1)), target_intrinsics, target_world2cam, sources, world2cam,
+          intrinsics, sharpness=float(color_sharpness)))
       weighted = np.where(seen[:, None], weighted, image_mean).reshape(shape)
       out['true_depth_weighted_psnr'] = metrics.psnr(weighted, gt)
       out['true_depth_weighted_ssim'] = metrics.ssim(weighted, gt)

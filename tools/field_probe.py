@@ -30,6 +30,7 @@ import optax
 from nerfdet_jax import cli
 from nerfdet_jax import losses
 from nerfdet_jax import metrics
+from nerfdet_jax import novel_views
 from nerfdet_jax import rendering
 from nerfdet_jax import train_lib
 from nerfdet_jax.data import pipeline
@@ -115,7 +116,7 @@ def main(argv):
         stride, n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
         spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius,
-        color_sharpness=gmlp_lib.color_sharpness(n))
+        color_sharpness=novel_views.render_color_sharpness(config))
 
   def evaluate(params, scenes):
     records = []

@@ -21,6 +21,7 @@ from nerfdet_jax import cli
 from nerfdet_jax import files
 from nerfdet_jax import metrics
 from nerfdet_jax import nerf_bounds
+from nerfdet_jax import novel_views
 from nerfdet_jax.data import pipeline
 
 _CONFIG = cli.define_config_file(
@@ -52,7 +53,7 @@ def main(argv):
           scene['target_world2cam'][view], scene['images'][keep], scene['world2cam'][keep],
           scene['intrinsics'][keep], near=n.near, far=n.far,
           n_samples=_SAMPLES.value or n.n_samples, margin=n.margin,
-          min_views=n.min_views, color_sharpness=float(n.color_sharpness))
+          min_views=n.min_views, color_sharpness=novel_views.render_color_sharpness(config))
       record = {'scene_id': str(scene['scene_id']), 'view': view, **{k: round(v, 4) for k, v in record.items()}}
       print(json.dumps(record), flush=True)
       records.append(record)
