@@ -489,6 +489,10 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   assert (original_branch.nerf.context_channels, original_branch.optim.nerf_lr_mult,
           original_branch.eval.nvs_color_sharpness) == (0, 1.0, -1.0)
   assert (default.optim.nerf_lr_mult, default.eval.nvs_color_sharpness) == (1.0, -1.0)
+  depth_context = config_utils.load_config('configs/synthetic.py:depth,context')
+  assert depth_context.nerf.context_channels == 16 and depth_context.nerf.depth_supervision
+  assert config_utils.load_config('configs/synthetic.py:context,nerf_original').nerf.context_channels == 0
+  assert config_utils.load_config('configs/scannet.py:context').nerf.context_channels == 16
   per_point = config_utils.load_config('configs/synthetic.py:depth,per_point')
   assert (per_point.nerf.context_channels, per_point.optim.nerf_lr_mult, per_point.eval.nvs_color_sharpness,
           per_point.nerf.depth_supervision) == (0, 1.0, -1.0, True)
