@@ -5,6 +5,7 @@
   .venv/bin/python benchmarks/components.py --component=nerf --config=configs/synthetic.py --dtype=bfloat16
   .venv/bin/python benchmarks/components.py --component=step --modes=fwd_bwd --repeats=3
   .venv/bin/python benchmarks/components.py --component=step --config=configs/synthetic.py --context_channels=16
+  .venv/bin/python benchmarks/components.py --component=nerf --config=configs/synthetic.py --color_sharpness=1000
 
 Components (each forward 'fwd' and forward + gradients 'fwd_bwd', as the training step differentiates it):
   backbone   ResNet + FPN P2 on the source views (uint8 -> normalised -> P2); gradients w.r.t. every parameter
@@ -55,11 +56,13 @@ COMPONENTS = ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'decode', '
 
 
 def _load_config(spec: str, dtype: str | None, conv_impl: str | None, views: int | None,
-                 context_channels: int = -1):
+                 context_channels: int = -1, color_sharpness: float = -1.0):
   config = config_utils.load_config(spec)
   config.unlock()
   if context_channels >= 0:
     config.nerf.context_channels = context_channels
+  if color_sharpness >= 0:
+    config.nerf.color_sharpness = color_sharpness
   if dtype:
     config.model.dtype = dtype
   if conv_impl:
@@ -181,6 +184,9 @@ def opacity_case(config, rng):
 
 def nerf_case(config, rng):
   n = config.nerf
+  if n.context_channels > 0:
+    raise SystemExit(f'--component=nerf times the per-point field; the config has '
+                     f'nerf.context_channels={n.context_channels}: pass --context_channels=0.')
   s = _sizes(config)
   scene = _scene(config)
   rgb01, mapped, world2cam, intrinsics = _source_views(config, scene, rng)
@@ -201,7 +207,8 @@ def nerf_case(config, rng):
     field = functools.partial(gmlp_lib.field_fn, gmlp, params)
     out = rendering.render_rays(field, rays['origins'], rays['directions'], t, rgb01, mapped, world2cam,
                                 intrinsics, s['stride'], min_views=n.min_views,
-                                min_observed_samples=n.min_observed_samples, remat=config.model.lift_remat)
+                                min_observed_samples=n.min_observed_samples, color_sharpness=n.color_sharpness,
+                                remat=config.model.lift_remat)
     loss = losses.photometric_loss(out['rgb'], rays['rgb'], out['valid'])
     if n.depth_supervision:
       loss = loss + losses.depth_loss(out['depth'], rays['depth'], out['valid'] & rays['valid'])
@@ -330,12 +337,16 @@ def main():
   parser.add_argument('--tag', default='', help='free text stored in the records')
   parser.add_argument('--context_channels', type=int, default=-1,
                       help="override nerf.context_channels, the density's spatial context (-1: the config's)")
+  parser.add_argument('--color_sharpness', type=float, default=-1.0,
+                      help='override nerf.color_sharpness, the rays\' direction-weighted colour (< 0: the config\'s)')
   args = parser.parse_args()
 
-  config = _load_config(args.config, args.dtype, args.conv_impl, args.views, args.context_channels)
+  config = _load_config(args.config, args.dtype, args.conv_impl, args.views, args.context_channels,
+                        args.color_sharpness)
   base = {'benchmark': 'components', 'component': args.component, 'config': args.config,
           'dtype': config.model.dtype, 'conv3d_impl': config.model.conv3d_impl, **_sizes(config),
           'context_channels': int(config.nerf.context_channels),
+          'color_sharpness': float(config.nerf.color_sharpness),
           'tag': args.tag, 'machine': common.machine()}
   if args.component == 'step':
     record = dict(base, mode='step', **step_record(config, args.repeats, args.warmup, args.analyse_only))

@@ -177,50 +177,9 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
       population variance (divided by the number of observing views).
     n_views: [N] float32, the number of views that observe each point.
   """
-  _check_views('images', images, world2cam, intrinsics)
-  if features.ndim != 4 or features.shape[0] != images.shape[0]:
-    raise ValueError(f'features must be [V, h, w, Cf] with V = {images.shape[0]} (the views of images), '
-                     f'got shape {features.shape}.')
-  if images.shape[-1] != 3:
-    raise ValueError(f'images must be RGB [V, H, W, 3], got shape {images.shape}.')
-  if not jnp.issubdtype(images.dtype, jnp.floating):
-    raise TypeError(f'images must be float RGB in [0, 1], got dtype {images.dtype}: divide uint8 images by 255.')
-  height, width = images.shape[1:3]
-  n_channels = 3 + features.shape[-1]
-  points = points.astype(jnp.float32)
-  shift = jax.lax.stop_gradient(jnp.concatenate([
-      jnp.mean(images, axis=(0, 1, 2), dtype=jnp.float32),
-      jnp.mean(features, axis=(0, 1, 2), dtype=jnp.float32)]))
-  inv_stride = 1.0 / feature_stride
-
-  def body(carry, view):
-    value_sum, square_sum, count = carry
-    view_image, view_features, view_world2cam, view_intrinsics = view
-    uv, observed = _observe(points, view_world2cam, view_intrinsics, height, width)
-    values = jnp.concatenate([bilinear_sample(view_image, uv),
-                              bilinear_sample(view_features, uv * inv_stride)], axis=-1)
-    centred = jnp.where(observed[:, None], values - shift, 0.0)
-    return (value_sum + centred, square_sum + centred * centred,
-            count + observed.astype(jnp.float32)), None
-
-  n_points = points.shape[0]
-  init = (jnp.zeros((n_points, n_channels), jnp.float32), jnp.zeros((n_points, n_channels), jnp.float32),
-          jnp.zeros((n_points,), jnp.float32))
-  value_sum, square_sum, count = _scan_views(body, init, (images, features, world2cam, intrinsics), remat)
-  seen = count[:, None] > 0
-  inv_count = 1.0 / jnp.maximum(count, 1.0)[:, None]
-  centred_mean = value_sum * inv_count
-  variance = jnp.maximum(square_sum * inv_count - centred_mean * centred_mean, 0.0)
-  mean = jnp.where(seen, centred_mean + shift, 0.0)
-  if isinstance(variance_scale, (tuple, list)):
-    k_rgb, k_features = variance_scale
-    scale = jnp.concatenate([jnp.full((3,), k_rgb, jnp.float32),
-                             jnp.full((n_channels - 3,), k_features, jnp.float32)])
-  else:
-    scale = variance_scale
-  exp_neg_var = jnp.where(seen, jnp.exp(-scale * variance), 0.0)
-  stats = jnp.concatenate([mean, exp_neg_var], axis=-1)
-  return stats, count
+  stats, n_views, _ = _scan_statistics(points, images, features, world2cam, intrinsics, feature_stride,
+                                       variance_scale, None, 0.0, remat)
+  return stats, n_views
 
 
 def direction_weighted_colors(points: Array, directions: Array, images: Array, world2cam: Array,
@@ -250,37 +209,112 @@ def direction_weighted_colors(points: Array, directions: Array, images: Array, w
     colors: [N, 3] float32, 0 where no view observes the point.
     n_views: [N] float32, the views that observe each point.
   """
+  _, n_views, colors = _scan_statistics(points, images, None, world2cam, intrinsics, 1.0, 1.0, directions,
+                                        sharpness, remat)
+  return colors, n_views
+
+
+def view_statistics_and_colors(points: Array, directions: Array, images: Array, features: Array,
+                               world2cam: Array, intrinsics: Array, feature_stride: float, sharpness: float, *,
+                               variance_scale: VarianceScale = 1.0,
+                               remat: bool = True) -> tuple[Array, Array, Array]:
+  """`view_statistics` and `direction_weighted_colors` in one scan over the views: each point is projected into
+  each view and its colour sampled there once for both (the NeRF rays' samples with an image-based colour).
+
+  Args: those of the two functions (`directions` and `sharpness` of `direction_weighted_colors`).
+
+  Returns:
+    stats, n_views: as `view_statistics`.
+    colors: [N, 3] as `direction_weighted_colors`.
+  """
+  return _scan_statistics(points, images, features, world2cam, intrinsics, feature_stride, variance_scale,
+                          directions, sharpness, remat)
+
+
+def _scan_statistics(points: Array, images: Array, features: Array | None, world2cam: Array, intrinsics: Array,
+                     feature_stride: float, variance_scale: VarianceScale, directions: Array | None,
+                     sharpness: float, remat: bool) -> tuple[Array | None, Array, Array | None]:
+  """The one scan behind the three public functions: the moments of the colours and features (when `features`
+  is given) and the direction-weighted colours (when `directions` is given), over the views that observe each
+  point. Returns (stats or None, n_views, colors or None)."""
   _check_views('images', images, world2cam, intrinsics)
-  if sharpness < 0:
+  if images.shape[-1] != 3:
+    raise ValueError(f'images must be RGB [V, H, W, 3], got shape {images.shape}.')
+  if not jnp.issubdtype(images.dtype, jnp.floating):
+    raise TypeError(f'images must be float RGB in [0, 1], got dtype {images.dtype}: divide uint8 images by 255.')
+  if features is not None and (features.ndim != 4 or features.shape[0] != images.shape[0]):
+    raise ValueError(f'features must be [V, h, w, Cf] with V = {images.shape[0]} (the views of images), '
+                     f'got shape {features.shape}.')
+  if directions is not None and sharpness < 0:
     raise ValueError(f'sharpness must be >= 0 (config.nerf.color_sharpness), got {sharpness}.')
   height, width = images.shape[1:3]
+  n_points = points.shape[0]
   points = points.astype(jnp.float32)
-  rays = jnp.broadcast_to(jnp.asarray(directions, jnp.float32), points.shape)
-  rays = rays / jnp.maximum(jnp.linalg.norm(rays, axis=-1, keepdims=True), 1e-12)
-  centres = geometry.invert_rigid(world2cam.astype(jnp.float32))[:, :3, 3]
+  init = {'count': jnp.zeros((n_points,), jnp.float32)}
+  xs = {'image': images, 'world2cam': world2cam, 'intrinsics': intrinsics}
+
+  if features is not None:
+    n_channels = 3 + features.shape[-1]
+    shift = jax.lax.stop_gradient(jnp.concatenate([
+        jnp.mean(images, axis=(0, 1, 2), dtype=jnp.float32),
+        jnp.mean(features, axis=(0, 1, 2), dtype=jnp.float32)]))
+    inv_stride = 1.0 / feature_stride
+    init['value_sum'] = jnp.zeros((n_points, n_channels), jnp.float32)
+    init['square_sum'] = jnp.zeros((n_points, n_channels), jnp.float32)
+    xs['features'] = features
+  if directions is not None:
+    rays = jnp.broadcast_to(jnp.asarray(directions, jnp.float32), points.shape)
+    rays = rays / jnp.maximum(jnp.linalg.norm(rays, axis=-1, keepdims=True), 1e-12)
+    xs['centre'] = geometry.invert_rigid(world2cam.astype(jnp.float32))[:, :3, 3]
+    init['color_sum'] = jnp.zeros((n_points, 3), jnp.float32)
+    init['weight_sum'] = jnp.zeros((n_points,), jnp.float32)
+    # The running maximum starts at the lowest possible score (-2k), so the first observing view never
+    # rescales the zero sums by an overflowing factor.
+    init['top'] = jnp.full((n_points,), -2.0 * sharpness, jnp.float32)
 
   def body(carry, view):
-    color_sum, weight_sum, top, count = carry
-    view_image, view_world2cam, view_intrinsics, centre = view
-    uv, observed = _observe(points, view_world2cam, view_intrinsics, height, width)
-    seen_from = points - centre
-    seen_from = seen_from / jnp.maximum(jnp.linalg.norm(seen_from, axis=-1, keepdims=True), 1e-12)
-    score = jnp.where(observed, sharpness * (jnp.sum(rays * seen_from, axis=-1) - 1.0), top)
-    new_top = jnp.maximum(top, score)
-    decay = jnp.exp(top - new_top)
-    weight = jnp.where(observed, jnp.exp(score - new_top), 0.0)
-    color = bilinear_sample(view_image, uv).astype(jnp.float32)
-    return (color_sum * decay[:, None] + weight[:, None] * color, weight_sum * decay + weight, new_top,
-            count + observed.astype(jnp.float32)), None
+    uv, observed = _observe(points, view['world2cam'], view['intrinsics'], height, width)
+    color = bilinear_sample(view['image'], uv)
+    new = {'count': carry['count'] + observed.astype(jnp.float32)}
+    if features is not None:
+      values = jnp.concatenate([color, bilinear_sample(view['features'], uv * inv_stride)], axis=-1)
+      centred = jnp.where(observed[:, None], values - shift, 0.0)
+      new['value_sum'] = carry['value_sum'] + centred
+      new['square_sum'] = carry['square_sum'] + centred * centred
+    if directions is not None:
+      # Online softmax over the views of k (cos theta - 1): the sums are rescaled when the maximum rises.
+      top = carry['top']
+      seen_from = points - view['centre']
+      seen_from = seen_from / jnp.maximum(jnp.linalg.norm(seen_from, axis=-1, keepdims=True), 1e-12)
+      score = jnp.where(observed, sharpness * (jnp.sum(rays * seen_from, axis=-1) - 1.0), top)
+      new_top = jnp.maximum(top, score)
+      decay = jnp.exp(top - new_top)
+      weight = jnp.where(observed, jnp.exp(score - new_top), 0.0)
+      new['color_sum'] = carry['color_sum'] * decay[:, None] + weight[:, None] * color.astype(jnp.float32)
+      new['weight_sum'] = carry['weight_sum'] * decay + weight
+      new['top'] = new_top
+    return new, None
 
-  n_points = points.shape[0]
-  # The running maximum starts at the lowest possible score (-2k), so the first observing view never rescales
-  # the zero sums by an overflowing factor.
-  init = (jnp.zeros((n_points, 3), jnp.float32), jnp.zeros((n_points,), jnp.float32),
-          jnp.full((n_points,), -2.0 * sharpness, jnp.float32), jnp.zeros((n_points,), jnp.float32))
-  color_sum, weight_sum, _, count = _scan_views(body, init, (images, world2cam, intrinsics, centres), remat)
-  colors = jnp.where(count[:, None] > 0, color_sum / jnp.maximum(weight_sum, 1e-30)[:, None], 0.0)
-  return colors, count
+  sums = _scan_views(body, init, xs, remat)
+  count = sums['count']
+  seen = count[:, None] > 0
+  stats = colors = None
+  if features is not None:
+    inv_count = 1.0 / jnp.maximum(count, 1.0)[:, None]
+    centred_mean = sums['value_sum'] * inv_count
+    variance = jnp.maximum(sums['square_sum'] * inv_count - centred_mean * centred_mean, 0.0)
+    mean = jnp.where(seen, centred_mean + shift, 0.0)
+    if isinstance(variance_scale, (tuple, list)):
+      k_rgb, k_features = variance_scale
+      scale = jnp.concatenate([jnp.full((3,), k_rgb, jnp.float32),
+                               jnp.full((n_channels - 3,), k_features, jnp.float32)])
+    else:
+      scale = variance_scale
+    exp_neg_var = jnp.where(seen, jnp.exp(-scale * variance), 0.0)
+    stats = jnp.concatenate([mean, exp_neg_var], axis=-1)
+  if directions is not None:
+    colors = jnp.where(seen, sums['color_sum'] / jnp.maximum(sums['weight_sum'], 1e-30)[:, None], 0.0)
+  return stats, count, colors
 
 
 # Added to both sides of the variance ratio of `variance_contrast`: a colour variance (of values in [0, 1]) below

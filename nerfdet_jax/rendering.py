@@ -300,14 +300,15 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
     if original_hw is not None:
       stats, n_views = lifting.original_ray_statistics(points, images, features, world2cam, intrinsics,
                                                        tuple(original_hw), remat=remat)
-    else:
-      stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, feature_stride,
-                                               variance_scale=variance_scale, remat=remat)
-    base = None
+      return points, stats, n_views, None
     if color_sharpness > 0:
-      base, _ = lifting.direction_weighted_colors(points, direction, images, world2cam, intrinsics,
-                                                  color_sharpness, remat=remat)
-    return points, stats, n_views, base
+      # One pass over the sources for the statistics and the image-based colour.
+      return points, *lifting.view_statistics_and_colors(points, direction, images, features, world2cam,
+                                                         intrinsics, feature_stride, color_sharpness,
+                                                         variance_scale=variance_scale, remat=remat)
+    stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, feature_stride,
+                                             variance_scale=variance_scale, remat=remat)
+    return points, stats, n_views, None
 
   if contrast_radius > 0 and original_hw is not None:
     raise ValueError('contrast_radius needs the statistics of lifting.view_statistics, not the original\'s '

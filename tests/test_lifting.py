@@ -567,3 +567,46 @@ def test_direction_weighted_colors_equal_naive_loop_and_gradient(remat):
   check_grads(lambda im: fn(im)[0], (images,), order=1, modes=['rev'], atol=1e-2, rtol=1e-2)
   grad = jax.grad(lambda im: jnp.sum(fn(im)[0]))(images)
   np.testing.assert_allclose(np.sum(grad), 3 * (want_count > 0).sum(), rtol=1e-4)
+
+
+@pytest.mark.parametrize('remat', [True, False])
+def test_view_statistics_and_colors_equal_the_two_scans(remat):
+  # The fused scan (one projection per point and view) gives both functions' values and their gradients.
+  stride = 2
+  features, world2cam, intrinsics, points = _scene(5, 24, 32, 4, 50, seed=11, stride=stride)
+  images = np.random.default_rng(12).uniform(size=(5, 24, 32, 3)).astype(np.float32)
+  directions = np.random.default_rng(13).normal(size=(50, 3)).astype(np.float32)
+  k, scale = 9.0, (30.0, 2.0)
+  weights_stats = np.random.default_rng(14).normal(size=(50, 2 * 7)).astype(np.float32)
+  weights_colors = np.random.default_rng(15).normal(size=(50, 3)).astype(np.float32)
+
+  def fused(im, f):
+    stats, n_views, colors = lifting.view_statistics_and_colors(points, directions, im, f, world2cam, intrinsics,
+                                                                stride, k, variance_scale=scale, remat=remat)
+    return stats, n_views, colors
+
+  def apart(im, f):
+    stats, n_views = lifting.view_statistics(points, im, f, world2cam, intrinsics, stride, variance_scale=scale,
+                                             remat=remat)
+    colors, color_views = lifting.direction_weighted_colors(points, directions, im, world2cam, intrinsics, k,
+                                                            remat=remat)
+    np.testing.assert_array_equal(n_views, color_views)
+    return stats, n_views, colors
+
+  got, want = jax.jit(fused)(images, features), apart(images, features)
+  np.testing.assert_allclose(got[0], want[0], rtol=1e-6, atol=1e-7)
+  np.testing.assert_array_equal(got[1], want[1])
+  np.testing.assert_allclose(got[2], want[2], rtol=1e-6, atol=1e-7)
+  assert (want[1] == 0).sum() >= 3 and (want[1] >= 2).sum() > 20
+  colors_naive, _ = _weighted_colors_naive(points, directions, images, world2cam, intrinsics, k)
+  np.testing.assert_allclose(got[2], colors_naive, rtol=1e-5, atol=1e-6)
+
+  def loss(fn, im, f):
+    stats, _, colors = fn(im, f)
+    return jnp.sum(stats * weights_stats) + jnp.sum(colors * weights_colors)
+
+  got_grads = jax.grad(lambda im, f: loss(fused, im, f), argnums=(0, 1))(images, features)
+  want_grads = jax.grad(lambda im, f: loss(apart, im, f), argnums=(0, 1))(images, features)
+  for g, w in zip(got_grads, want_grads):
+    assert np.abs(w).max() > 0
+    np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
