@@ -85,17 +85,31 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   h.max_outputs = 200
 
   o.lr = 1e-3
-  o.epochs = 12
+  # 14 epochs (672 steps), the rate divided by 10 at epochs 10 and 13 (the original's 12 with 8 and 11, the last
+  # four and the last epoch at the lower rates), evaluated once, at the end: the time three evaluations took
+  # goes to two more epochs within `make train`'s 30 minutes (seed 0: mAP@0.25 0.640 against 0.565 at 12 epochs;
+  # README "Results"). `:epochs12` restores the 12-epoch schedule, evaluated every 4 epochs, of the runs that
+  # chose the NeRF branch; `--config.train.eval_every_epochs=N` adds evaluations (held-out curves, ~1.5 min each).
+  o.epochs = 14
+  o.decay_epochs = (10, 13)
   c.runtime.cpu_devices = 2             # the 2-core default machine: 2 devices x 1 scene (~2x the throughput)
   c.runtime.log_every = 20
   c.runtime.checkpoint_every = 200
-  t.eval_every_epochs = 4
+  t.eval_every_epochs = 0               # only at the end (train.eval_at_end)
   c.eval.nvs = True                     # every evaluation also renders the held-out views (PSNR, SSIM, depth)
   c.eval.nvs_novel_views = 4            # the 'nearest' protocol on 40-frame rooms: 4 novel views x 20 sources
   c.eval.nvs_nearest_sources = 20
 
   return apply_variants(c, arg, 'configs/synthetic.py', {'tiny': _tiny, 'oriented': _oriented,
-                                                         'per_point': _per_point})
+                                                         'per_point': _per_point, 'epochs12': _epochs12})
+
+
+def _epochs12(c: ml_collections.ConfigDict) -> None:
+  """The 12-epoch schedule (576 steps, the rate / 10 at epochs 8 and 11, as the original's) evaluated every 4
+  epochs: the schedule of the runs that chose the NeRF branch (the README's rows that say so)."""
+  c.optim.epochs = 12
+  c.optim.decay_epochs = (8, 11)
+  c.train.eval_every_epochs = 4
 
 
 def _per_point(c: ml_collections.ConfigDict) -> None:

@@ -501,10 +501,17 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
     config_defaults.apply_common_variant(with_context, 'nerf_original')
   assert with_context.nerf.context_channels == 0
   assert default.nerf.context_channels == scannet.context_channels == 0
+  # The synthetic schedule: 14 epochs evaluated at the end; `epochs12` the earlier 12 evaluated every 4, with the
+  # rest of the config (here `:depth`'s) kept.
+  schedule = lambda c: (c.optim.epochs, tuple(c.optim.decay_epochs), c.train.eval_every_epochs, c.train.eval_at_end)
+  assert schedule(synthetic_default) == (14, (10, 13), 0, True)
+  depth_12 = config_utils.load_config('configs/synthetic.py:depth,epochs12')
+  assert schedule(depth_12) == (12, (8, 11), 4, True)
+  assert depth_12.nerf.depth_supervision and depth_12.nerf.context_channels == 16
   # An unknown name is refused with every known one listed: the common variants and the file's own.
   with pytest.raises(errors.ConfigError, match="Unknown variant 'tinny'") as refused:
     config_utils.load_config('configs/synthetic.py:tinny')
-  for name in (*config_defaults.COMMON_VARIANTS, 'tiny', 'per_point'):
+  for name in (*config_defaults.COMMON_VARIANTS, 'tiny', 'per_point', 'epochs12'):
     assert name in str(refused.value), name
 
 
