@@ -3,6 +3,7 @@
 Train + evaluate:  python train.py                    (this config, workdir runs/synthetic)
                    python train.py --config=configs/synthetic.py:baseline   (no NeRF branch, same budget)
                    python train.py --config=configs/synthetic.py:per_point  (the previous default's NeRF branch)
+                   python train.py --config=configs/synthetic.py:epochs12   (the earlier 12-epoch schedule)
 Tests:             --config=configs/synthetic.py:tiny  (a few seconds a step)
 Evaluate:          python eval.py --ckpt=runs/synthetic
 
