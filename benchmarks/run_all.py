@@ -45,7 +45,9 @@ ORIGINAL_MEMORY_GB = {('lifting', 20, 'fwd'): 2.0, ('lifting', 40, 'fwd'): 3.5, 
 def plan(quick: bool) -> list[dict]:
   """The runs: component, config, views (0 = the config's), dtype, modes."""
   if quick:
-    runs = [dict(component=c, config=SYNTHETIC) for c in ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head')]
+    runs = [dict(component=c, config=SYNTHETIC) for c in ('backbone', 'lifting', 'opacity', 'neck_head')]
+    # The nerf component times the per-point field (the synthetic default's context is part of the step).
+    runs += [dict(component='nerf', config=SYNTHETIC, context_channels=0)]
     runs += [dict(component='lifting', config=SYNTHETIC, views=v) for v in (20, 40)]
     runs += [dict(component='step', config=SYNTHETIC)]
     return runs
@@ -72,6 +74,8 @@ def run_one(spec: dict, repeats: int, warmup: int, jsonl: str, invocation: dict)
     cmd.append(f'--views={spec["views"]}')
   if spec.get('dtype'):
     cmd.append(f'--dtype={spec["dtype"]}')
+  if 'context_channels' in spec:
+    cmd.append(f'--context_channels={spec["context_channels"]}')
   print('$', ' '.join(cmd[1:]), flush=True)
   start = time.perf_counter()
   proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, check=False)
