@@ -207,7 +207,8 @@ def nerf_case(config, rng):
     field = functools.partial(gmlp_lib.field_fn, gmlp, params)
     out = rendering.render_rays(field, rays['origins'], rays['directions'], t, rgb01, mapped, world2cam,
                                 intrinsics, s['stride'], min_views=n.min_views,
-                                min_observed_samples=n.min_observed_samples, color_sharpness=n.color_sharpness,
+                                min_observed_samples=n.min_observed_samples,
+                                color_sharpness=gmlp_lib.color_sharpness(n),
                                 remat=config.model.lift_remat)
     loss = losses.photometric_loss(out['rgb'], rays['rgb'], out['valid'])
     if n.depth_supervision:
