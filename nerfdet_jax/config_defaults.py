@@ -134,6 +134,10 @@ def base_config() -> ml_collections.ConfigDict:
   n.photometric_loss = 'l2'             # the per-ray colour error, summed over R, G, B: 'l2' (squared, the
                                         # original's) or 'l1' (absolute; `losses.photometric_loss`)
   n.depth_weight = 1.0                  # of the depth L1 (metres) beside the summed squared colour error (original: 1)
+  n.depth_loss = 'expected'             # how the depth term scores a ray: 'expected' (the original: the L1 of the
+                                        # rendered, expected depth) or 'weights' (the weights' mean distance from
+                                        # the true depth, met only by weights on the surface; losses.
+                                        # weights_depth_loss)
   n.distortion_weight = 0.0             # mip-NeRF 360's distortion loss on the ray weights, per metre
                                         # (`rendering.distortion`; the original has none: 0)
   n.render_chunk = 2048                 # rays per chunk when rendering whole images at evaluation

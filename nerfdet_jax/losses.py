@@ -177,3 +177,35 @@ def depth_loss(pred_depth: Array, target_depth: Array, mask: Array) -> Array:
     scalar float32; 0 when every ray is masked.
   """
   return masked_mean(jnp.abs(pred_depth.astype(jnp.float32) - target_depth.astype(jnp.float32)), mask)
+
+
+# How `config.nerf.depth_loss` measures a ray's rendered depth against its true depth (`depth_loss`,
+# `weights_depth_loss`).
+DEPTH_KINDS = ('expected', 'weights')
+
+
+def weights_depth_loss(weights: Array, t: Array, target_depth: Array, mask: Array) -> Array:
+  """Masked mean over rays of the weights' mean distance from the true depth:
+  sum_i w_i |t_i - gt| / (sum_i w_i + 1e-3), in metres.
+
+  The L1 of the expected depth (`depth_loss`) is met by weights spread on both sides of the surface, whose
+  mean lands on it; this one is met only by weights on the surface (by Jensen's inequality it is never below
+  |sum_i w_i t_i / sum_i w_i - gt|, with equality when every weight sits at one depth). Normalised by the
+  ray's opacity as the rendered depth is, so it is not lowered by making the ray transparent.
+
+  Args:
+    weights: [R, S] volume-rendering weights (`rendering.volume_render`).
+    t: [R, S] or [S] their sample depths, metres (camera z).
+    target_depth: [R] true depth, metres.
+    mask: [R] bool / float; should already exclude target_depth <= 0.
+
+  Returns:
+    scalar float32; 0 when every ray is masked.
+  """
+  weights = weights.astype(jnp.float32)
+  t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), weights.shape)
+  # A masked ray's target (e.g. NaN where a sensor has none) reaches neither the value nor the gradient.
+  target = jnp.where(jnp.asarray(mask, jnp.float32) > 0, target_depth.astype(jnp.float32), 0.0)
+  distance = jnp.abs(t - target[:, None])
+  per_ray = jnp.sum(weights * distance, axis=-1) / (jnp.sum(weights, axis=-1) + 1e-3)
+  return masked_mean(per_ray, mask)

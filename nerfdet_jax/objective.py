@@ -85,7 +85,14 @@ def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict
       terms['photometric_coarse'] = jnp.mean(coarse)
       total = total + n.photometric_weight * n.coarse_weight * terms['photometric_coarse']
     if n.depth_supervision:
-      depth = jax.vmap(losses.depth_loss)(rays['depth'], rays['target_depth'], rays['valid'])
+      if n.depth_loss not in losses.DEPTH_KINDS:
+        raise errors.ConfigError(f'config.nerf.depth_loss must be one of {losses.DEPTH_KINDS}, got '
+                                 f'{n.depth_loss!r}.')
+      if n.depth_loss == 'weights':
+        depth = jax.vmap(losses.weights_depth_loss)(rays['weights'], rays['t'], rays['target_depth'],
+                                                    rays['valid'])
+      else:
+        depth = jax.vmap(losses.depth_loss)(rays['depth'], rays['target_depth'], rays['valid'])
       terms['depth'] = jnp.mean(depth)
       total = total + n.depth_weight * terms['depth']
     # The weights' spread along the rays (metres, `rendering.distortion`), logged always, a loss when weighted.

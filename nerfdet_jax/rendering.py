@@ -290,8 +290,9 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
       the ray; 0: the plain mean of the statistics. Not with original_hw.
 
   Returns:
-    dict(rgb [3], depth [], median_depth [], opacity [], weights [S (+ Sf)], distortion [] (`distortion` of the
-    weights over the camera depths t, deltas the steps of t), observed [S] bool, valid [] bool) and, with
+    dict(rgb [3], depth [], median_depth [], opacity [], weights [S (+ Sf)], t [S (+ Sf)] (the weights' sample
+    depths, sorted), distortion [] (`distortion` of the weights over the camera depths t, deltas the steps of
+    t), observed [S] bool, valid [] bool) and, with
     fine_u, coarse_rgb [3], coarse_depth [] of the coarse samples alone. The observed / valid rules use the
     coarse samples.
   """
@@ -338,6 +339,9 @@ def render_ray(field_fn: FieldFn, origin: Array, direction: Array, t: Array, ima
                     jnp.concatenate([stats, fine_stats])[order], jnp.concatenate([n_views, fine_views])[order],
                     None if base is None else jnp.concatenate([base, fine_base])[order])
     out['coarse_rgb'], out['coarse_depth'] = coarse['rgb'], coarse['depth']
+    out['t'] = all_t
+  else:
+    out['t'] = jnp.asarray(t, jnp.float32)
   out['observed'] = observed
   out['valid'] = jnp.sum(observed) >= min_observed_samples
   return out
@@ -364,8 +368,8 @@ def render_rays(field_fn: FieldFn, origins: Array, directions: Array, t: Array, 
     the rest: as `render_ray`.
 
   Returns:
-    dict(rgb [R, 3], depth [R], opacity [R], weights [R, S], distortion [R], observed [R, S] bool,
-    valid [R] bool).
+    dict(rgb [R, 3], depth [R], opacity [R], weights [R, S], t [R, S] (the weights' sample depths),
+    distortion [R], observed [R, S] bool, valid [R] bool).
   """
   bounds = (jnp.min(t), jnp.max(t)) if batch_depth_clamp else None
 

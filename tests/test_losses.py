@@ -247,3 +247,42 @@ def test_training_objective_takes_the_configured_photometric_loss():
   config = config_utils.load_config('configs/synthetic.py:tiny', {'nerf.photometric_loss': 'huber'})
   with pytest.raises(errors.ConfigError, match="config.nerf.photometric_loss must be one of .* got 'huber'"):
     objective.compute_losses({'nerf': rays}, {}, config)
+
+
+def test_weights_depth_loss_closed_forms_and_gradient():
+  t = np.array([1.0, 2.0, 3.0, 4.0], np.float32)
+  # Ray 0: all its weight at 2 m, truth 2.5 m -> 0.5 (the expected depth's L1 is 0.5 too).
+  # Ray 1: the weight split evenly between 2 and 4 m, truth 3 m: the expected depth (3 m) is exact, the weights
+  #   are 1 m from the truth each -> 1.0 (here the two losses differ: 0 against 1).
+  # Ray 2: masked, with a NaN target that must reach neither the value nor the gradient.
+  weights = np.array([[0.0, 0.9, 0.0, 0.0], [0.0, 0.4, 0.0, 0.4], [0.2, 0.2, 0.2, 0.2]], np.float32)
+  target = np.array([2.5, 3.0, np.nan], np.float32)
+  mask = np.array([True, True, False])
+  value = losses.weights_depth_loss(weights, t, target, mask)
+  np.testing.assert_allclose(value, (0.9 * 0.5 / (0.9 + 1e-3) + 0.8 * 1.0 / (0.8 + 1e-3)) / (2 + 1e-6), rtol=1e-5)
+  expected_depth = (weights * t).sum(-1) / weights.sum(-1)
+  np.testing.assert_allclose(losses.depth_loss(expected_depth, np.nan_to_num(target), mask), 0.5 / 2, rtol=1e-5)
+  # Per-ray t ([R, S]) gives the same as the shared [S].
+  np.testing.assert_allclose(losses.weights_depth_loss(weights, np.broadcast_to(t, weights.shape), target, mask),
+                             value, rtol=1e-6)
+  # Gradient w.r.t. the weights: m_r (|t_i - gt| - L_r) / (W_r + eps) / sum m, L_r the ray's loss, W_r its weight sum.
+  grad = np.asarray(jax.grad(losses.weights_depth_loss)(weights, t, target, mask))
+  for r in range(2):
+    total = weights[r].sum() + 1e-3
+    per_ray = (weights[r] * np.abs(t - target[r])).sum() / total
+    np.testing.assert_allclose(grad[r], (np.abs(t - target[r]) - per_ray) / total / (2 + 1e-6), rtol=1e-4, atol=1e-7)
+  np.testing.assert_array_equal(grad[2], 0)
+  # Never below the expected depth's L1 (Jensen), over random weights and truths.
+  rng = np.random.default_rng(0)
+  many = rng.uniform(0, 1, (64, 4)).astype(np.float32)
+  truth = rng.uniform(0.5, 4.5, 64).astype(np.float32)
+  each = np.ones(64, bool)
+  for r in range(64):
+    one = np.zeros(64, bool)
+    one[r] = True
+    expected_one = (many[r] * t).sum() / many[r].sum()
+    assert (float(losses.weights_depth_loss(many, t, truth, one))
+            >= abs(expected_one - truth[r]) * many[r].sum() / (many[r].sum() + 1e-3) - 1e-5)
+  # Every ray masked: 0 with a zero gradient.
+  none_value, none_grad = jax.value_and_grad(losses.weights_depth_loss)(many, t, truth, ~each)
+  assert float(none_value) == 0.0 and not np.asarray(none_grad).any()

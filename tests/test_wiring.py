@@ -192,6 +192,43 @@ def test_total_is_the_weighted_sum_of_its_terms(root):
   np.testing.assert_allclose(float(terms['total']), float(want), rtol=1e-6)
 
 
+def test_weights_depth_loss_scores_the_models_weights_and_reaches_only_the_density(root):
+  """`nerf.depth_loss='weights'`: the depth term is the weights' mean distance from the true depth, recomputed in
+  numpy from the rays the model returns (their weights sum to the rays' opacity, their depths are the stratified
+  samples), never below the expected depth's L1; alone it trains the density layers and no colour layer."""
+  config = _tiny(root, 'depth', **{'nerf.depth_loss': 'weights'})
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config)
+  key = jax.random.key(3)
+
+  def depth_term(params):
+    outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                             rngs={'nerf': key}, mutable=['batch_stats'])
+    return objective.compute_losses(outputs, batch, config)['depth'], outputs['nerf']
+
+  (term, rays), grads = jax.jit(jax.value_and_grad(depth_term, has_aux=True))(variables['params'])
+  rays = jax.tree.map(np.asarray, rays)
+  n = config.nerf
+  assert rays['t'].shape == rays['weights'].shape == (1, n.n_rays, n.n_samples)
+  bins = np.linspace(n.near, n.far, n.n_samples)
+  assert np.all(np.diff(rays['t'], axis=-1) > 0) and np.all(np.abs(rays['t'] - bins) <= (bins[1] - bins[0]))
+  np.testing.assert_allclose(rays['weights'].sum(-1), rays['opacity'], rtol=1e-5, atol=1e-6)
+  valid, truth = rays['valid'][0], rays['target_depth'][0]
+  assert valid.sum() > 0 and np.all(truth[valid] > 0)
+  w, t = rays['weights'][0].astype(np.float64), rays['t'][0].astype(np.float64)
+  per_ray = (w * np.abs(t - truth[:, None])).sum(-1) / (w.sum(-1) + 1e-3)
+  np.testing.assert_allclose(float(term), per_ray[valid].mean(), rtol=1e-4)
+  expected_l1 = np.abs(rays['depth'][0] - truth) * w.sum(-1) / (w.sum(-1) + 1e-3)
+  assert np.all(per_ray[valid] >= expected_l1[valid] - 1e-4) and float(term) > expected_l1[valid].mean()
+  for name in DENSITY_ONLY:
+    assert _abs_sum(grads['gmlp'][name]) > 0, f'the depth term does not reach {name}'
+  for name in COLOUR_LAYERS:
+    assert _abs_sum(grads['gmlp'][name]) == 0, f'the depth term reaches the colour layer {name}'
+  with pytest.raises(errors.ConfigError, match="config.nerf.depth_loss must be one of .* got 'median'"):
+    objective.compute_losses({'nerf': rays}, batch, _tiny(root, 'depth', **{'nerf.depth_loss': 'median'}))
+
+
 @pytest.mark.parametrize('variant', [{}, {'nerf.variance_scale': 50.0, 'nerf.alpha_spacing': True,
                                           'nerf.density_activation': 'softplus', 'nerf.density_bias': -1.0,
                                           'nerf.rgb_variance_scale': 200.0}])

@@ -337,6 +337,8 @@ class NeRFDet(nn.Module):
                     distortion=out['distortion'])
       if fine_u is not None:
         result['coarse_rgb'] = out['coarse_rgb']
+      if use_depth and n.depth_loss == 'weights':
+        result['weights'], result['t'] = out['weights'], out['t']
       return result
 
     return jax.vmap(one_scene)(
