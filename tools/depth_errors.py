@@ -118,7 +118,7 @@ def draw(pairs, names, path: str) -> None:
       axes[row, column].axis('off')
       fig.colorbar(image, ax=axes[row, column], fraction=0.035)
   fig.tight_layout()
-  fig.savefig(path, dpi=80)
+  fig.savefig(path, dpi=64)
   plt.close(fig)
 
 
