@@ -133,7 +133,7 @@ def base_config() -> ml_collections.ConfigDict:
   n.photometric_weight = 1.0
   n.photometric_loss = 'l2'             # the per-ray colour error, summed over R, G, B: 'l2' (squared, the
                                         # original's) or 'l1' (absolute; `losses.photometric_loss`)
-  n.depth_weight = 1.0                  # of the depth L1 (metres) beside the summed squared colour error (original: 1)
+  n.depth_weight = 1.0                  # of the depth term (metres, `depth_loss`) beside the colour error (original: 1)
   n.depth_loss = 'expected'             # how the depth term scores a ray: 'expected' (the original: the L1 of the
                                         # rendered, expected depth) or 'weights' (the weights' mean distance from
                                         # the true depth, met only by weights on the surface; losses.
