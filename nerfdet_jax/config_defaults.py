@@ -300,6 +300,7 @@ def _nerf_original(c: ml_collections.ConfigDict) -> None:
   n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
   n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
   n.contrast_radius, n.photometric_loss, n.context_channels, n.color_sharpness = 0, 'l2', 0, 0.0
+  n.depth_loss = 'expected'
   c.optim.nerf_lr_mult = 1.0            # the original trains every parameter at one rate
   c.eval.nvs_color_sharpness = -1.0     # and renders its C-MLP colour (no image-based colour to weight)
   c.model.opacity_floor = 0.0

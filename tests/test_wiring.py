@@ -500,12 +500,16 @@ def test_nerf_only_training_raises_the_held_out_psnr(root):
 
 def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root):
   original = _tiny(root, 'nerf_original').nerf
+  changed = _tiny(root, **{'nerf.depth_loss': 'weights'})
+  config_defaults.apply_common_variant(changed, 'nerf_original')
+  assert changed.nerf.depth_loss == 'expected'        # the variant restores it whatever came before
   assert (original.density_activation, original.density_bias, original.alpha_spacing, original.color_mode,
           original.opacity_grad_scale, original.variance_scale, original.n_importance,
           original.depth_weight, original.photometric_loss) == ('relu', 0.0, False, 'mlp', 1.0, 1.0, 0, 1.0, 'l2')
   scannet = config_utils.load_config('configs/scannet.py:depth').nerf
   assert (scannet.density_activation, scannet.color_mode, scannet.opacity_grad_scale,
-          scannet.depth_weight, scannet.photometric_loss) == ('relu', 'mlp', 1.0, 1.0, 'l2')
+          scannet.depth_weight, scannet.photometric_loss, scannet.depth_loss) == ('relu', 'mlp', 1.0, 1.0, 'l2',
+                                                                                  'expected')
   learns = config_utils.load_config('configs/scannet.py:nerf_learns')
   default = _tiny(root)
   assert (default.nerf.depth_weight, default.nerf.photometric_loss) == (0.1, 'l1')
