@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from nerfdet_jax import config_utils
+from nerfdet_jax import errors
 
 TOOL = os.path.join(config_utils.REPO_ROOT, 'tools', 'depth_errors.py')
 
@@ -65,7 +66,8 @@ def test_breakdown_closed_forms():
   assert out['edges']['share'] == pytest.approx(edges.sum() / pixels)
   assert out['edges']['rmse'] == pytest.approx(0.2) and out['edges']['too_near'] == 1.0
   assert out['rest']['rmse'] == pytest.approx(0.1) and out['rest']['share'] == pytest.approx(rest.sum() / pixels)
-  assert out['beyond_0.25'] == pytest.approx({'share': box.sum() / pixels, 'share_of_squared_error': box.sum() / squared})
+  assert out['beyond_0.25'] == pytest.approx({'share': box.sum() / pixels,
+                                              'share_of_squared_error': box.sum() / squared})
   assert out['beyond_1.0'] == {'share': 0.0, 'share_of_squared_error': 0.0}
   np.testing.assert_allclose(out['rmse_clipped_0.5'],
                              np.sqrt((box.sum() * 0.25 + edges.sum() * 0.04 + rest.sum() * 0.01) / pixels))
@@ -74,7 +76,7 @@ def test_breakdown_closed_forms():
   assert both['views'] == 2 and both['pixels'] == 2 * pixels
   np.testing.assert_allclose(both['view_rmse'], (out['rmse'] + 0.5) / 2)
   np.testing.assert_allclose(both['rmse'], np.sqrt((squared + 0.25 * pixels) / (2 * pixels)))
-  with pytest.raises(ValueError, match='No pixel with a true depth'):
+  with pytest.raises(errors.InputError, match='No pixel with a true depth'):
     tool.breakdown([(pred, np.zeros_like(gt))])
 
 
@@ -95,7 +97,8 @@ def test_the_cli_reads_the_evaluation_files(tmp_path):
   cv2.imwrite(str(folder / 'val_0001_view0_depth.png'), np.zeros((4, 8, 3), np.uint8))
   bad = subprocess.run([sys.executable, TOOL, f'--eval_dir={tmp_path / "eval"}'], capture_output=True, text=True,
                        cwd=config_utils.REPO_ROOT)
-  assert bad.returncode != 0 and 'val_0001_view0_depth.png: not a depth pair' in bad.stderr
+  assert bad.returncode == 2 and 'val_0001_view0_depth.png: not a depth pair' in bad.stderr
+  assert 'Traceback' not in bad.stderr
   empty = subprocess.run([sys.executable, TOOL, f'--eval_dir={tmp_path}/nothing'], capture_output=True, text=True,
                          cwd=config_utils.REPO_ROOT)
-  assert empty.returncode != 0 and 'No nvs/*_depth.png under' in empty.stderr
+  assert empty.returncode == 2 and 'No nvs/*_depth.png under' in empty.stderr and 'Traceback' not in empty.stderr

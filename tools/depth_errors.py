@@ -22,10 +22,11 @@ import glob
 import json
 import os
 
-from absl import app
 from absl import flags
 import numpy as np
 
+from nerfdet_jax import cli
+from nerfdet_jax import errors
 from nerfdet_jax import metrics
 
 _EVAL_DIR = flags.DEFINE_string('eval_dir', None, 'an evaluation folder, or a folder above several (a run\'s eval/)',
@@ -42,7 +43,7 @@ def read_depth_pair(path: str) -> tuple[np.ndarray, np.ndarray]:
   import cv2  # pylint: disable=g-import-not-at-top
   pair = cv2.imread(path, cv2.IMREAD_UNCHANGED)
   if pair is None or pair.dtype != np.uint16 or pair.ndim != 2 or pair.shape[1] % 2:
-    raise ValueError(f'{path}: not a depth pair written by eval.py --nvs (a 16-bit single-channel PNG, the '
+    raise errors.InputError(f'{path}: not a depth pair written by eval.py --nvs (a 16-bit single-channel PNG, the '
                      'rendered and the true depth side by side); point --eval_dir at an evaluation folder.')
   width = pair.shape[1] // 2
   depth = pair.astype(np.float64) / 1000.0
@@ -63,22 +64,23 @@ def edge_pixels(depth: np.ndarray, step: float = EDGE_STEP, radius: int = EDGE_R
 
 def breakdown(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict:
   """The pooled errors of (rendered, true) depth pairs (metres, true <= 0 where unknown); see the module doc."""
-  errors, kinds, view_rmse = [], [], []
+  view_errors, kinds, view_rmse = [], [], []
   for pred, gt in pairs:
     known = gt > 0
     if not known.any():
       continue
     front, edge = metrics.foreground_pixels(gt), edge_pixels(gt)
     kind = np.where(front, 0, np.where(edge, 1, 2))
-    errors.append((pred - gt)[known])
+    view_errors.append((pred - gt)[known])
     kinds.append(kind[known])
-    view_rmse.append(float(np.sqrt(np.mean(errors[-1] ** 2))))
-  if not errors:
-    raise ValueError('No pixel with a true depth in the depth pairs: the evaluation had no depth to compare with.')
-  error, kind = np.concatenate(errors), np.concatenate(kinds)
+    view_rmse.append(float(np.sqrt(np.mean(view_errors[-1] ** 2))))
+  if not view_errors:
+    raise errors.InputError('No pixel with a true depth in the depth pairs: the evaluation had no depth to compare '
+                            'with.')
+  error, kind = np.concatenate(view_errors), np.concatenate(kinds)
   squared = error ** 2
   total = float(np.sum(squared))
-  out = {'views': len(errors), 'pixels': int(error.size), 'rmse': float(np.sqrt(np.mean(squared))),
+  out = {'views': len(view_errors), 'pixels': int(error.size), 'rmse': float(np.sqrt(np.mean(squared))),
          'view_rmse': float(np.mean(view_rmse)), 'mae': float(np.mean(np.abs(error))),
          'median_abs': float(np.median(np.abs(error))), 'p90_abs': float(np.quantile(np.abs(error), 0.9))}
   for index, name in enumerate(('foreground', 'edges', 'rest')):
@@ -97,8 +99,8 @@ def breakdown(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict:
 def depth_files(eval_dir: str) -> list[str]:
   files = sorted(glob.glob(os.path.join(eval_dir, '**', 'nvs', '*_depth.png'), recursive=True))
   if not files:
-    raise app.UsageError(f'No nvs/*_depth.png under {eval_dir!r}: point --eval_dir at the folder eval.py --nvs '
-                         'wrote (eval.py --out, or a run\'s eval/<step>), or at a run\'s eval/.')
+    raise errors.MissingInputError(f'No nvs/*_depth.png under {eval_dir!r}: point --eval_dir at the folder eval.py '
+                                   '--nvs wrote (eval.py --out, or a run\'s eval/<step>), or at a run\'s eval/.')
   return files
 
 
@@ -133,4 +135,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  cli.run(main)
