@@ -16,6 +16,7 @@ from nerfdet_jax import metrics
 from nerfdet_jax import rendering
 from nerfdet_jax import visualize as vis
 from nerfdet_jax.data import pipeline
+from nerfdet_jax.data import transforms
 from nerfdet_jax.models import gmlp as gmlp_lib
 from nerfdet_jax.models import nerfdet
 
@@ -64,8 +65,8 @@ def render_novel_views(config, model, variables, host_batch, out_dir, render=Non
   """Renders the first config.eval.nvs_views target views of each valid scene of a host batch; returns per-view
   metric records and writes into out_dir/nvs, per view, `<scene>_view<v>.png` (rendered colour | ground truth |
   rendered depth [| ground-truth depth] | depth scale in metres, `visualize.nvs_comparison`) and
-  `<scene>_view<v>_depth.png` (uint16 millimetres, rendered | ground truth). `render`: a `make_render_fn` to
-  reuse (built here if None)."""
+  `<scene>_view<v>_depth.png` (`write_depth_pair`: uint16 millimetres, rendered | ground truth). `render`: a
+  `make_render_fn` to reuse (built here if None)."""
   import cv2  # pylint: disable=g-import-not-at-top
   render = make_render_fn(config, model) if render is None else render
   margin = config.nerf.margin
@@ -101,9 +102,28 @@ def render_novel_views(config, model, variables, host_batch, out_dir, render=Non
         title = f'{name}  PSNR {record["psnr"]:.2f} dB  SSIM {record["ssim"]:.3f}'
         picture = vis.nvs_comparison(pred, gt, np.asarray(out['depth']), gt_depth, title=title)
         cv2.imwrite(os.path.join(folder, f'{name}.png'), picture[..., ::-1])
-        depth_mm = np.concatenate([np.asarray(out['depth']), gt_depth], axis=1) * 1000.0
-        cv2.imwrite(os.path.join(folder, f'{name}_depth.png'), np.clip(depth_mm, 0, 65535).astype(np.uint16))
+        write_depth_pair(os.path.join(folder, f'{name}_depth.png'), np.asarray(out['depth']), gt_depth)
   return records
+
+
+def write_depth_pair(path: str, rendered: np.ndarray, true: np.ndarray) -> None:
+  """One view's rendered and true depth (metres, [H, W] each) side by side as a uint16 PNG of millimetres (0 where
+  the truth is unknown, clipped at 65.535 m): the `<view>_depth.png` of `render_novel_views`."""
+  import cv2  # pylint: disable=g-import-not-at-top
+  depth_mm = np.concatenate([rendered, true], axis=1) * 1000.0
+  cv2.imwrite(path, np.clip(depth_mm, 0, 65535).astype(np.uint16))
+
+
+def read_depth_pair(path: str) -> tuple[np.ndarray, np.ndarray]:
+  """(rendered, true) depth in metres from a `write_depth_pair` file; one error naming the file otherwise."""
+  with open(path, 'rb') as f:
+    pair = transforms.decode_depth_png(f.read())
+  if pair is None or pair.shape[1] % 2:
+    raise errors.InputError(f'{path}: not a depth pair written by eval.py --nvs (a 16-bit single-channel PNG, the '
+                            'rendered and the true depth side by side); point at an evaluation folder.')
+  depth = pair.astype(np.float64) / 1000.0
+  width = pair.shape[1] // 2
+  return depth[:, :width], depth[:, width:]
 
 
 def evaluate_novel_views(config: ml_collections.ConfigDict, model, variables: dict, *, split: str | None = None,

@@ -14,6 +14,7 @@ import pytest
 
 from nerfdet_jax import config_utils
 from nerfdet_jax import errors
+from nerfdet_jax import novel_views
 
 TOOL = os.path.join(config_utils.REPO_ROOT, 'tools', 'depth_errors.py')
 
@@ -84,9 +85,11 @@ def test_the_cli_reads_the_evaluation_files(tmp_path):
   pred, gt, _, _, _ = _view()
   folder = tmp_path / 'eval' / '000672' / 'nvs'
   folder.mkdir(parents=True)
-  # As novel_views.render_novel_views writes them: rendered | true, uint16 millimetres.
-  cv2.imwrite(str(folder / 'val_0000_view0_depth.png'),
-              np.clip(np.concatenate([pred, gt], axis=1) * 1000.0, 0, 65535).astype(np.uint16))
+  # As novel_views.render_novel_views writes them; read back to the millimetre.
+  novel_views.write_depth_pair(str(folder / 'val_0000_view0_depth.png'), pred, gt)
+  back = novel_views.read_depth_pair(str(folder / 'val_0000_view0_depth.png'))
+  np.testing.assert_allclose(back[0], pred, atol=5e-4)
+  np.testing.assert_allclose(back[1], gt, atol=5e-4)
   result = subprocess.run([sys.executable, TOOL, f'--eval_dir={tmp_path / "eval"}'], capture_output=True, text=True,
                           check=True, cwd=config_utils.REPO_ROOT)
   out = json.loads(result.stdout.strip().splitlines()[-1])

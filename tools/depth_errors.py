@@ -3,8 +3,9 @@
   .venv/bin/python tools/depth_errors.py --eval_dir=RUN/eval [--figure=errors.png] [--figure_views=6]
 
 Reads the `<view>_depth.png` files that `eval.py --nvs` (and every evaluation during training) writes into
-`<eval folder>/nvs` (uint16 millimetres, the rendered depth left of the true one), from every such folder under
---eval_dir, and prints one JSON line of the errors pooled over all their pixels with a true depth:
+`<eval folder>/nvs` (`novel_views.write_depth_pair`: uint16 millimetres, the rendered depth left of the true
+one), from every such folder under --eval_dir, and prints one JSON line of the errors pooled over all their
+pixels with a true depth:
   - rmse / mae / the median and the 90th percentile of |rendered - true| (metres), and `view_rmse`, the mean of
     the views' RMSEs (the evaluation's `nvs_depth_rmse`, up to the millimetre rounding of the files);
   - per kind of pixel (`foreground`: the furniture before the walls, `metrics.foreground_pixels`; `edges`: within
@@ -28,6 +29,7 @@ import numpy as np
 from nerfdet_jax import cli
 from nerfdet_jax import errors
 from nerfdet_jax import metrics
+from nerfdet_jax import novel_views
 
 _EVAL_DIR = flags.DEFINE_string('eval_dir', None, 'an evaluation folder, or a folder above several (a run\'s eval/)',
                                 required=True)
@@ -36,18 +38,6 @@ _FIGURE_VIEWS = flags.DEFINE_integer('figure_views', 6, 'views in --figure')
 EDGE_STEP = 0.3         # metres of true depth between the nearest and the farthest pixel of a window ...
 EDGE_RADIUS = 2         # ... of (2 r + 1) x (2 r + 1) pixels for its centre to count as an edge
 THRESHOLDS = (0.25, 0.5, 1.0)
-
-
-def read_depth_pair(path: str) -> tuple[np.ndarray, np.ndarray]:
-  """(rendered, true) depth in metres from one `<view>_depth.png` (uint16 mm, rendered | true side by side)."""
-  import cv2  # pylint: disable=g-import-not-at-top
-  pair = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-  if pair is None or pair.dtype != np.uint16 or pair.ndim != 2 or pair.shape[1] % 2:
-    raise errors.InputError(f'{path}: not a depth pair written by eval.py --nvs (a 16-bit single-channel PNG, the '
-                     'rendered and the true depth side by side); point --eval_dir at an evaluation folder.')
-  width = pair.shape[1] // 2
-  depth = pair.astype(np.float64) / 1000.0
-  return depth[:, :width], depth[:, width:]
 
 
 def edge_pixels(depth: np.ndarray, step: float = EDGE_STEP, radius: int = EDGE_RADIUS) -> np.ndarray:
@@ -73,7 +63,7 @@ def breakdown(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict:
     kind = np.where(front, 0, np.where(edge, 1, 2))
     view_errors.append((pred - gt)[known])
     kinds.append(kind[known])
-    view_rmse.append(float(np.sqrt(np.mean(view_errors[-1] ** 2))))
+    view_rmse.append(metrics.depth_metrics(pred, gt)['rmse'])
   if not view_errors:
     raise errors.InputError('No pixel with a true depth in the depth pairs: the evaluation had no depth to compare '
                             'with.')
@@ -127,7 +117,7 @@ def draw(pairs, names, path: str) -> None:
 def main(argv):
   del argv
   files = depth_files(_EVAL_DIR.value)
-  pairs = [read_depth_pair(f) for f in files]
+  pairs = [novel_views.read_depth_pair(f) for f in files]
   print(json.dumps({'eval_dir': _EVAL_DIR.value, **breakdown(pairs)}))
   if _FIGURE.value:
     count = max(1, _FIGURE_VIEWS.value)
