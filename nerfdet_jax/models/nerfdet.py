@@ -136,7 +136,8 @@ class NeRFDet(nn.Module):
       (reg = positive face distances in metres), 'count' [S, X, Y, Z] views that see each voxel, 'alpha'
       [S, X, Y, Z] opacity (ones when the opacity is off) and, when rendering, 'nerf': dict of per-ray arrays
       [S, R, ...]: rgb, depth, valid (the ray mask), target_rgb, target_depth (0 where unknown), opacity (sum of
-      the weights), view and pixels (u, v) of the target pixel, and coarse_rgb with config.nerf.n_importance.
+      the weights), view and pixels (u, v) of the target pixel, distortion, weights [S, R, Ns] and t [S, R, Ns]
+      (their sample depths; `losses.weights_depth_loss`), and coarse_rgb with config.nerf.n_importance.
       Without the detector (config.model.detector False) there are no 'cls' / 'ctr' / 'reg'.
     """
     cfg = self.config
@@ -334,11 +335,9 @@ class NeRFDet(nn.Module):
         valid = valid & (rays['depth'] > 0)
       result = dict(rgb=out['rgb'], depth=out['depth'], valid=valid, target_rgb=rays['rgb'],
                     target_depth=rays['depth'], opacity=out['opacity'], view=rays['view'], pixels=rays['pixels'],
-                    distortion=out['distortion'])
+                    distortion=out['distortion'], weights=out['weights'], t=out['t'])
       if fine_u is not None:
         result['coarse_rgb'] = out['coarse_rgb']
-      if use_depth and n.depth_loss == 'weights':
-        result['weights'], result['t'] = out['weights'], out['t']
       return result
 
     return jax.vmap(one_scene)(
