@@ -6,6 +6,7 @@
   .venv/bin/python benchmarks/components.py --component=step --modes=fwd_bwd --repeats=3
   .venv/bin/python benchmarks/components.py --component=step --config=configs/synthetic.py --context_channels=16
   .venv/bin/python benchmarks/components.py --component=nerf --config=configs/synthetic.py --color_sharpness=1000
+  .venv/bin/python benchmarks/components.py --component=step --config=configs/synthetic.py:depth --view_depth_scale=0.5
 
 Components (each forward 'fwd' and forward + gradients 'fwd_bwd', as the training step differentiates it):
   backbone   ResNet + FPN P2 on the source views (uint8 -> normalised -> P2); gradients w.r.t. every parameter
@@ -56,9 +57,11 @@ COMPONENTS = ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'decode', '
 
 
 def _load_config(spec: str, dtype: str | None, conv_impl: str | None, views: int | None,
-                 context_channels: int = -1, color_sharpness: float = -1.0):
+                 context_channels: int = -1, color_sharpness: float = -1.0, view_depth_scale: float = -1.0):
   config = config_utils.load_config(spec)
   config.unlock()
+  if view_depth_scale >= 0:
+    config.nerf.view_depth_scale = view_depth_scale
   if context_channels >= 0:
     config.nerf.context_channels = context_channels
   if color_sharpness >= 0:
@@ -340,14 +343,17 @@ def main():
                       help="override nerf.context_channels, the density's spatial context (-1: the config's)")
   parser.add_argument('--color_sharpness', type=float, default=-1.0,
                       help='override nerf.color_sharpness, the rays\' direction-weighted colour (< 0: the config\'s)')
+  parser.add_argument('--view_depth_scale', type=float, default=-1.0,
+                      help="override nerf.view_depth_scale, the sources' depth maps (< 0: the config's)")
   args = parser.parse_args()
 
   config = _load_config(args.config, args.dtype, args.conv_impl, args.views, args.context_channels,
-                        args.color_sharpness)
+                        args.color_sharpness, args.view_depth_scale)
   base = {'benchmark': 'components', 'component': args.component, 'config': args.config,
           'dtype': config.model.dtype, 'conv3d_impl': config.model.conv3d_impl, **_sizes(config),
           'context_channels': int(config.nerf.context_channels),
           'color_sharpness': float(config.nerf.color_sharpness),
+          'view_depth_scale': float(config.nerf.view_depth_scale),
           'tag': args.tag, 'machine': common.machine()}
   if args.component == 'step':
     record = dict(base, mode='step', **step_record(config, args.repeats, args.warmup, args.analyse_only))

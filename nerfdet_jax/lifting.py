@@ -126,16 +126,68 @@ def bilinear_sample(image: Array, uv: Array) -> Array:
   return top * (1.0 - dv) + bottom * dv
 
 
-# k of exp(-k var): one for every channel, or (k_rgb, k_features).
-VarianceScale = float | tuple[float, float]
+# k of exp(-k var): one for every channel, or (k_rgb, k_features), or (k_rgb, k_features, s): the last feature
+# channel is then a per-view depth map, read as the agreement exp(-((z - D) / s)^2) (`view_statistics`).
+VarianceScale = float | tuple[float, float] | tuple[float, float, float]
 
 
-def _observe(points: Array, world2cam: Array, intrinsics: Array, height: int, width: int) -> tuple[Array, Array]:
+def view_depth_agreement(depth: Array, view_depth: Array, scale: float) -> Array:
+  """exp(-((z - D) / s)^2): 1 where a point's depth z in a view is the depth D that view's map gives at its
+  projection, exp(-1) at s metres off."""
+  return jnp.exp(-jnp.square((depth - view_depth) / scale))
+
+
+def split_variance_scale(variance_scale: VarianceScale) -> tuple[VarianceScale, float]:
+  """(the k of exp(-k var), the view depth's scale s; 0 without a view depth) of a `VarianceScale`."""
+  if isinstance(variance_scale, (tuple, list)) and len(variance_scale) == 3:
+    k_rgb, k_features, scale = (float(v) for v in variance_scale)
+    if scale <= 0:
+      raise ValueError(f'the view depth scale must be > 0 metres (config.nerf.view_depth_scale), got {scale}.')
+    return (k_rgb, k_features), scale
+  return variance_scale, 0.0
+
+
+def _observe(points: Array, world2cam: Array, intrinsics: Array, height: int, width: int,
+             with_depth: bool = False) -> tuple[Array, ...]:
   """Pixel coordinates [N, 2] of points [N, 3] in one view and whether the view observes each one: inside the image
-  (0 <= u <= W - 1, 0 <= v <= H - 1, at image resolution) and in front of the camera (the statistics' rule)."""
+  (0 <= u <= W - 1, 0 <= v <= H - 1, at image resolution) and in front of the camera (the statistics' rule); with
+  `with_depth` also the points' depths [N] in the view."""
   uv, depth = geometry.project_points(points, world2cam, intrinsics)
   u, v = uv[:, 0], uv[:, 1]
-  return uv, (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (depth > 0)
+  observed = (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1) & (depth > 0)
+  return (uv, observed, depth) if with_depth else (uv, observed)
+
+
+def view_depth_error(points: Array, view_depth: Array, world2cam: Array, intrinsics: Array, image_hw: Sequence[int],
+                     stride: float) -> tuple[Array, Array]:
+  """How far each view's depth map is from known surface points: the mean over the views that observe a point
+  (the rule of `view_statistics`, at image size `image_hw`) of |D_v(u, v) - z_v|, D_v bilinearly sampled from the
+  stride-s map at the point's projection and z_v the point's depth in view v. A point hidden from a view by a
+  nearer surface still counts there (nothing here knows the occluders), so the error is an upper bound where
+  surfaces hide each other.
+
+  Args:
+    points: [N, 3] world metres (the true surface points of target pixels).
+    view_depth: [V, h, w] metres, the views' depth maps at stride `stride`.
+    world2cam, intrinsics: [V, 4, 4], [V, 3, 3] (at image resolution).
+    image_hw: (H, W) of the images the intrinsics are for.
+    stride: image pixels per map pixel.
+
+  Returns:
+    error: [N] float32 metres, 0 where no view observes the point.
+    n_views: [N] float32, the views that observe each point.
+  """
+  height, width = image_hw
+  points = points.astype(jnp.float32)
+
+  def one_view(depth_map, w2c, intr):
+    uv, observed, depth = _observe(points, w2c, intr, height, width, with_depth=True)
+    sampled = bilinear_sample(depth_map[..., None], uv / stride)[:, 0]
+    return jnp.where(observed, jnp.abs(sampled - depth), 0.0), observed.astype(jnp.float32)
+
+  errors, seen = jax.vmap(one_view)(view_depth.astype(jnp.float32), world2cam, intrinsics)
+  n_views = jnp.sum(seen, axis=0)
+  return jnp.sum(errors, axis=0) / jnp.maximum(n_views, 1.0), n_views
 
 
 def view_statistics(points: Array, images: Array, features: Array, world2cam: Array, intrinsics: Array,
@@ -169,7 +221,10 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
     variance_scale: k in exp(-k var). The original's k = 1 leaves the RGB term within a per cent of 1 for any
       plausible spread of colours in [0, 1] (a variance of 0.005, a metre off a textured surface, gives 0.995);
       k ~ 1 / (typical variance) spreads it over (0, 1). A pair (k_rgb, k_features) scales the colour and the
-      feature channels apart (the learnt features' variances are not on the colours' scale).
+      feature channels apart (the learnt features' variances are not on the colours' scale). A triple (k_rgb,
+      k_features, s) also makes the last feature channel a depth map D (metres) of each view: in its place each
+      view contributes `view_depth_agreement(z, D(u, v), s)`, z the point's depth in that view, so its mean
+      says how many sources' maps put a surface at the point.
     remat: checkpoint the per-view scan body (backward memory independent of V).
 
   Returns:
@@ -250,6 +305,10 @@ def _scan_statistics(points: Array, images: Array, features: Array | None, world
   height, width = images.shape[1:3]
   n_points = points.shape[0]
   points = points.astype(jnp.float32)
+  variance_scale, depth_scale = split_variance_scale(variance_scale)
+  if depth_scale > 0 and (features is None or features.shape[-1] < 1):
+    raise ValueError('a view depth scale needs the depth map as the last feature channel; the features have '
+                     f'shape {None if features is None else features.shape}.')
   init = {'count': jnp.zeros((n_points,), jnp.float32)}
   xs = {'image': images, 'world2cam': world2cam, 'intrinsics': intrinsics}
 
@@ -258,6 +317,8 @@ def _scan_statistics(points: Array, images: Array, features: Array | None, world
     shift = jax.lax.stop_gradient(jnp.concatenate([
         jnp.mean(images, axis=(0, 1, 2), dtype=jnp.float32),
         jnp.mean(features, axis=(0, 1, 2), dtype=jnp.float32)]))
+    if depth_scale > 0:
+      shift = shift.at[-1].set(0.5)       # the agreement, in (0, 1], replaces the depth map's channel
     inv_stride = 1.0 / feature_stride
     init['value_sum'] = jnp.zeros((n_points, n_channels), jnp.float32)
     init['square_sum'] = jnp.zeros((n_points, n_channels), jnp.float32)
@@ -273,11 +334,16 @@ def _scan_statistics(points: Array, images: Array, features: Array | None, world
     init['top'] = jnp.full((n_points,), -2.0 * sharpness, jnp.float32)
 
   def body(carry, view):
-    uv, observed = _observe(points, view['world2cam'], view['intrinsics'], height, width)
+    uv, observed, depth = _observe(points, view['world2cam'], view['intrinsics'], height, width,
+                                   with_depth=True)
     color = bilinear_sample(view['image'], uv)
     new = {'count': carry['count'] + observed.astype(jnp.float32)}
     if features is not None:
-      values = jnp.concatenate([color, bilinear_sample(view['features'], uv * inv_stride)], axis=-1)
+      sampled = bilinear_sample(view['features'], uv * inv_stride)
+      if depth_scale > 0:
+        agreement = view_depth_agreement(depth, sampled[:, -1], depth_scale)
+        sampled = jnp.concatenate([sampled[:, :-1], agreement[:, None]], axis=-1)
+      values = jnp.concatenate([color, sampled], axis=-1)
       centred = jnp.where(observed[:, None], values - shift, 0.0)
       new['value_sum'] = carry['value_sum'] + centred
       new['square_sum'] = carry['square_sum'] + centred * centred

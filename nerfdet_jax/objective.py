@@ -95,6 +95,19 @@ def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict
         depth = jax.vmap(losses.depth_loss)(rays['depth'], rays['target_depth'], rays['valid'])
       terms['depth'] = jnp.mean(depth)
       total = total + n.depth_weight * terms['depth']
+    if 'view_depth_error' in rays:
+      # The sources' depth maps (config.nerf.view_depth_scale) at the rays' true surface points: logged, a loss
+      # when weighted.
+      terms['view_depth'] = jnp.mean(jax.vmap(losses.masked_mean)(rays['view_depth_error'],
+                                                                  rays['view_depth_seen']))
+      if n.view_depth_weight > 0:
+        if not config.data.use_depth:
+          raise errors.ConfigError(f'config.nerf.view_depth_weight={n.view_depth_weight} needs the target views\' '
+                                   'depth: set config.data.use_depth=True (and give the scenes depth frames).')
+        total = total + n.view_depth_weight * terms['view_depth']
+    elif n.view_depth_weight > 0:
+      raise errors.ConfigError(f'config.nerf.view_depth_weight={n.view_depth_weight} weighs the view depth maps '
+                               'of config.nerf.view_depth_scale > 0: set it too, or the weight to 0.')
     # The weights' spread along the rays (metres, `rendering.distortion`), logged always, a loss when weighted.
     terms['distortion'] = jnp.mean(jax.vmap(losses.masked_mean)(rays['distortion'], rays['valid']))
     if n.distortion_weight > 0:

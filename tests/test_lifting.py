@@ -67,8 +67,9 @@ def _bilinear_np(image, u, v):
   return result
 
 
-def _statistics_naive(points, images, features, world2cam, intrinsics, stride):
-  """Per point: gather the observed views' samples, then numpy mean / population variance over them."""
+def _statistics_naive(points, images, features, world2cam, intrinsics, stride, depth_scale=0.0):
+  """Per point: gather the observed views' samples, then numpy mean / population variance over them; with
+  `depth_scale` s the last feature channel is a depth map D, replaced by exp(-((z - D) / s)^2)."""
   height, width = images.shape[1:3]
   channels = 3 + features.shape[-1]
   stats = np.zeros((len(points), 2 * channels))
@@ -79,8 +80,10 @@ def _statistics_naive(points, images, features, world2cam, intrinsics, stride):
       uv, depth = _project_np(points[index:index + 1], world2cam[view], intrinsics[view])
       u, v = uv[0]
       if 0 <= u <= width - 1 and 0 <= v <= height - 1 and depth[0] > 0:
-        samples.append(np.concatenate([_bilinear_np(images[view], u, v),
-                                       _bilinear_np(features[view], u / stride, v / stride)]))
+        sampled = _bilinear_np(features[view], u / stride, v / stride)
+        if depth_scale:
+          sampled[-1] = np.exp(-((depth[0] - sampled[-1]) / depth_scale) ** 2)
+        samples.append(np.concatenate([_bilinear_np(images[view], u, v), sampled]))
     n_views[index] = len(samples)
     if samples:
       samples = np.stack(samples)
@@ -610,3 +613,71 @@ def test_view_statistics_and_colors_equal_the_two_scans(remat):
   for g, w in zip(got_grads, want_grads):
     assert np.abs(w).max() > 0
     np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------------ view depth
+
+
+def _depth_scene():
+  """`_scene` whose last feature channel is a depth map of 1-4 m (the views stand 2.5 m from the origin)."""
+  stride = 4
+  features, world2cam, intrinsics, points = _scene(5, 24, 32, 4, 40, seed=7, stride=stride)
+  features[..., -1] = np.random.default_rng(8).uniform(1.0, 4.0, features.shape[:-1])
+  images = np.random.default_rng(9).uniform(size=(5, 24, 32, 3)).astype(np.float32)
+  return images, features, world2cam, intrinsics, points, stride
+
+
+@pytest.mark.parametrize('remat', [True, False])
+def test_view_depth_agreement_replaces_the_depth_channel(remat):
+  images, features, world2cam, intrinsics, points, stride = _depth_scene()
+  stats, n_views = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride,
+                                           variance_scale=(1.0, 1.0, 0.5), remat=remat)
+  want, want_views = _statistics_naive(points, images, features, world2cam, intrinsics, stride, depth_scale=0.5)
+  np.testing.assert_array_equal(n_views, want_views)
+  np.testing.assert_allclose(stats, want, rtol=2e-5, atol=2e-5)
+  # The other channels are those without the view depth; the agreement spans (0, 1) at the observed points.
+  plain, _ = lifting.view_statistics(points, images, features, world2cam, intrinsics, stride)
+  channels = 3 + features.shape[-1]
+  keep = [c for c in range(2 * channels) if c not in (channels - 1, 2 * channels - 1)]
+  np.testing.assert_allclose(np.asarray(stats)[:, keep], np.asarray(plain)[:, keep], rtol=1e-6, atol=1e-6)
+  agreement = np.asarray(stats)[want_views > 0, channels - 1]
+  assert agreement.min() < 0.2 and agreement.max() > 0.5 and np.all((agreement > 0) & (agreement <= 1))
+  with pytest.raises(ValueError, match='view depth scale must be > 0'):
+    lifting.view_statistics(points, images, features, world2cam, intrinsics, stride, variance_scale=(1, 1, 0))
+
+
+def test_view_depth_agreement_by_hand_and_its_gradient():
+  # One camera at the origin looking down +z, a constant depth map of 2 m: a point at z = 2 agrees fully, at
+  # z = 2.5 (s = 0.5 off) exp(-1); d/dD of exp(-((z - D) / s)^2) = 2 (z - D) / s^2 exp(-((z - D) / s)^2).
+  world2cam = np.eye(4, dtype=np.float32)[None]
+  intrinsics = np.array([[[10.0, 0, 3.5], [0, 10.0, 3.5], [0, 0, 1]]], np.float32)
+  images = np.full((1, 8, 8, 3), 0.5, np.float32)
+  points = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.5], [0.1, -0.1, 1.0]], np.float32)
+
+  def agreement(depth_value):
+    features = jnp.full((1, 8, 8, 1), depth_value, jnp.float32)
+    stats, _ = lifting.view_statistics(points, images, features, world2cam, intrinsics, 1.0,
+                                       variance_scale=(1.0, 1.0, 0.5))
+    return stats[:, 3]
+
+  np.testing.assert_allclose(agreement(2.0), [1.0, np.exp(-1.0), np.exp(-4.0)], rtol=1e-6)
+  grad = jax.jacobian(agreement)(2.0)
+  np.testing.assert_allclose(grad, [0.0, 2 * 0.5 / 0.25 * np.exp(-1.0), 2 * -1.0 / 0.25 * np.exp(-4.0)],
+                             rtol=1e-5, atol=1e-7)
+
+
+def test_view_depth_error_against_a_loop():
+  images, features, world2cam, intrinsics, points, stride = _depth_scene()
+  depth_maps = features[..., -1]
+  error, n_views = lifting.view_depth_error(points, depth_maps, world2cam, intrinsics, images.shape[1:3], stride)
+  height, width = images.shape[1:3]
+  for index, point in enumerate(points):
+    errors = []
+    for view in range(len(images)):
+      uv, depth = _project_np(point[None], world2cam[view], intrinsics[view])
+      u, v = uv[0]
+      if 0 <= u <= width - 1 and 0 <= v <= height - 1 and depth[0] > 0:
+        errors.append(abs(_bilinear_np(depth_maps[view][..., None], u / stride, v / stride)[0] - depth[0]))
+    assert n_views[index] == len(errors)
+    np.testing.assert_allclose(error[index], np.mean(errors) if errors else 0.0, rtol=1e-5, atol=1e-5)
+  assert np.sum(np.asarray(n_views) == 0) >= 3 and np.sum(np.asarray(n_views) >= 2) > 20

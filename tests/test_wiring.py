@@ -176,6 +176,72 @@ def test_no_mapped_features_the_gmlp_reads_the_colour_statistics_alone(root):
   np.testing.assert_allclose(np.asarray(alpha[0]), np.asarray(want), rtol=1e-3, atol=1e-4)
 
 
+def test_view_depth_map_feeds_the_field_and_learns_from_both_losses(root):
+  """nerf.view_depth_scale: the mapped features get one more channel, the sources' depth maps (near + softplus
+  of the `view_depth` layer, which starts at zero: 3 m everywhere); the G-MLP reads their agreement in its place;
+  the logged / weighted 'view_depth' term is `lifting.view_depth_error` recomputed outside from the captured maps
+  and the rays' true surface points; it trains the layer (and, through it, the 2D network), never the G-MLP, and
+  the photometric loss reaches the layer through the agreement."""
+  scale, weight = 0.5, 0.3
+  config = _tiny(root, 'depth', **{'nerf.view_depth_scale': scale, 'nerf.view_depth_weight': weight})
+  n, m = config.nerf, config.model
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  params = variables['params']
+  assert params['mapping']['kernel'].shape[-1] == n.feature_channels
+  assert params['view_depth']['kernel'].shape[-1] == 1 and _abs_sum(params['view_depth']['kernel']) == 0
+  # A perturbed layer, so the maps vary and their gradient reaches the FPN.
+  params = dict(params, view_depth={'kernel': 0.05 * jax.random.normal(jax.random.key(7),
+                                                                       params['view_depth']['kernel'].shape),
+                                    'bias': params['view_depth']['bias']})
+  want_width = 3 + 6 * n.pe_freqs + 2 * (3 + n.feature_channels + 1)
+  assert variables['params']['gmlp']['trunk_0']['kernel'].shape[0] == want_width
+  batch = _batch(config)
+  key = jax.random.key(6, impl=config.rng_impl)
+
+  def terms_of(params):
+    outputs, state = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                                 rngs={'nerf': key}, mutable=['batch_stats', 'intermediates'],
+                                 capture_intermediates=lambda mdl, _: mdl.name == 'view_depth')
+    return objective.compute_losses(outputs, batch, config), (outputs['nerf'], state['intermediates'])
+
+  fresh = jax.jit(terms_of)(variables['params'])[1][1]['view_depth']['__call__'][0]
+  np.testing.assert_allclose(n.near + np.logaddexp(0.0, np.asarray(fresh, np.float64) + 2.73725), 3.0, rtol=1e-4)
+  terms, (rays, captured) = jax.jit(terms_of)(params)
+  maps = n.near + np.logaddexp(0.0, np.asarray(captured['view_depth']['__call__'][0][..., 0], np.float64) + 2.73725)
+  assert maps.min() > n.near and maps.std() > 0.05
+  seen, truth = np.asarray(rays['view_depth_seen'][0]), np.asarray(rays['target_depth'][0])
+  assert seen.sum() > 0 and np.all(truth[seen] > 0)
+  # The rays' directions have camera z = 1, so the surface point of pixel (u, v) is the target's camera centre
+  # plus depth times the back-projected pixel.
+  w2c = np.asarray(batch['target_world2cam'][0], np.float64)
+  intr = np.asarray(batch['target_intrinsics'][0], np.float64)
+  view, pixels = np.asarray(rays['view'][0]), np.asarray(rays['pixels'][0], np.float64)
+  homogeneous = np.concatenate([pixels, np.ones_like(pixels[:, :1])], -1)
+  cam = np.einsum('rij,rj->ri', np.linalg.inv(intr[view]), homogeneous) * truth[:, None]
+  c2w = np.linalg.inv(w2c[view])
+  surface = np.einsum('rij,rj->ri', c2w[:, :3, :3], cam) + c2w[:, :3, 3]
+  error, n_views = lifting.view_depth_error(jnp.asarray(surface, jnp.float32), jnp.asarray(maps[0], jnp.float32),
+                                            batch['world2cam'][0], batch['intrinsics'][0],
+                                            batch['images'].shape[2:4], m.feature_stride)
+  keep = (np.asarray(n_views) > 0) & (truth > 0)
+  np.testing.assert_array_equal(keep, seen)
+  np.testing.assert_allclose(float(terms['view_depth']), np.asarray(error)[keep].mean(), rtol=1e-3)
+  assert float(terms['view_depth']) > 0.3
+  want = (terms['cls'] + terms['centerness'] + terms['bbox'] + terms['photometric'] + n.depth_weight * terms['depth']
+          + weight * terms['view_depth'])
+  np.testing.assert_allclose(float(terms['total']), float(want), rtol=1e-6)
+
+  grad = lambda name: jax.jit(jax.grad(lambda p: terms_of(p)[0][name]))(params)
+  view_depth, photometric = grad('view_depth'), grad('photometric')
+  assert _abs_sum(view_depth['gmlp']) == 0 and _abs_sum(view_depth['mapping']) == 0
+  assert _abs_sum(view_depth['view_depth']) > 0 and _abs_sum(view_depth['fpn']) > 0
+  assert _abs_sum(photometric['view_depth']) > 0 and _abs_sum(photometric['gmlp']) > 0
+  with pytest.raises(errors.ConfigError, match='view_depth_weight=0.3 weighs the view depth maps'):
+    objective.compute_losses({'nerf': {k: v for k, v in rays.items() if not k.startswith('view_depth')}}, batch,
+                             _tiny(root, 'depth', **{'nerf.view_depth_weight': weight}))
+
+
 def test_total_is_the_weighted_sum_of_its_terms(root):
   weights = {'head.cls_weight': 0.7, 'head.centerness_weight': 1.3, 'head.bbox_weight': 2.0,
              'nerf.photometric_weight': 0.4, 'nerf.depth_weight': 3.0, 'nerf.distortion_weight': 0.05}

@@ -135,12 +135,25 @@ def from_config(nerf: ml_collections.ConfigDict, **kwargs) -> GeometryMLP:
                      color_mode=nerf.color_mode, **kwargs)
 
 
-def variance_scales(nerf: ml_collections.ConfigDict) -> float | tuple[float, float]:
+def variance_scales(nerf: ml_collections.ConfigDict) -> lifting.VarianceScale:
   """The `variance_scale` argument of `lifting.view_statistics` for `config.nerf`: `variance_scale` on every
-  channel, or (rgb_variance_scale, variance_scale) when `rgb_variance_scale` > 0."""
+  channel, or (rgb_variance_scale, variance_scale) when `rgb_variance_scale` > 0, and with `view_depth_scale` > 0
+  the triple (colour k, feature k, view_depth_scale) that reads the last mapped channel as a depth map."""
+  if nerf.view_depth_scale < 0:
+    raise errors.ConfigError(f'config.nerf.view_depth_scale must be >= 0 metres (0: no view depth), got '
+                             f'{nerf.view_depth_scale}.')
+  k_rgb = float(nerf.rgb_variance_scale) if nerf.rgb_variance_scale > 0 else float(nerf.variance_scale)
+  if nerf.view_depth_scale > 0:
+    return (k_rgb, float(nerf.variance_scale), float(nerf.view_depth_scale))
   if nerf.rgb_variance_scale > 0:
-    return (float(nerf.rgb_variance_scale), float(nerf.variance_scale))
+    return (k_rgb, float(nerf.variance_scale))
   return nerf.variance_scale
+
+
+def mapped_channels(nerf: ml_collections.ConfigDict) -> int:
+  """Channels of the per-view maps the statistics read: the `mapping` features and, with `view_depth_scale` > 0,
+  the view depth map after them."""
+  return int(nerf.feature_channels) + (1 if nerf.view_depth_scale > 0 else 0)
 
 
 def color_sharpness(nerf: ml_collections.ConfigDict, value: float | None = None,

@@ -107,6 +107,17 @@ def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
   return scale * x + (1.0 - scale) * jax.lax.stop_gradient(x)
 
 
+# softplus(VIEW_DEPTH_BIAS) = 2.8: a fresh view depth map lies 2.8 m beyond the near plane (3 m from the camera
+# at the default 0.2 m, about the rooms' typical depth).
+VIEW_DEPTH_BIAS = 2.73725
+
+
+def view_depth_map(raw: jax.Array, near: float) -> jax.Array:
+  """A view's depth map (metres) from the raw output of the `view_depth` layer: near + softplus(raw +
+  VIEW_DEPTH_BIAS), so it never lies in front of the near plane."""
+  return near + jax.nn.softplus(raw.astype(jnp.float32) + VIEW_DEPTH_BIAS)
+
+
 class NeRFDet(nn.Module):
   """The whole detector. `config` is the full (frozen) experiment config."""
   config: ml_collections.FrozenConfigDict  # data / model / nerf / head sections are read
@@ -186,6 +197,10 @@ class NeRFDet(nn.Module):
             f'config.nerf.color_sharpness={n.color_sharpness} weights the sources of lifting.view_statistics; '
             'set it to 0 with config.model.original.ray_statistics.')
       # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
+      if n.view_depth_scale > 0 and (original.voxel_statistics or original.ray_statistics):
+        raise errors.ConfigError(
+            f'config.nerf.view_depth_scale={n.view_depth_scale} reads the statistics of lifting.view_statistics; '
+            'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
       if n.feature_channels > 0:
         mapping = nn.Dense(n.feature_channels, name='mapping')
         mapped = mapping(scaled_gradient(p2, n.feature_grad_scale))
@@ -193,14 +208,20 @@ class NeRFDet(nn.Module):
         # No learnt features: the G-MLP reads the colour statistics alone (and the 2D network gets no NeRF
         # gradient); `mapping` and the bias it would carry do not exist.
         mapped = jnp.zeros(p2.shape[:-1] + (0,), jnp.float32)
+      if n.view_depth_scale > 0:
+        # One more channel after the features: each source view's depth map (metres), from P2 by a 1 x 1 layer
+        # that starts at zero, so every map starts at the same depth and learns from the losses that read it.
+        raw_depth = nn.Dense(1, kernel_init=nn.initializers.zeros, name='view_depth')(
+            scaled_gradient(p2, n.feature_grad_scale))
+        mapped = jnp.concatenate([mapped, view_depth_map(raw_depth, n.near)], axis=-1)
       rgb01 = colors
       # The features the ray samples read: the original slices P2 to the unpadded image first.
       ray_mapped = (mapped[:, :, :hw[0] // stride, :hw[1] // stride] if original.ray_statistics else mapped)
       # One submodule, one parameter tree for both paths (the voxel opacity and the rays), which apply the tree
       # as a pure function (jax.vmap / lax.map accept it, a bound module they do not). The colour layers exist
       # only with the NeRF branch.
-      gmlp_params = gmlp_lib.from_config(n, name='gmlp').parameters(gmlp_lib.input_width(n, n.feature_channels),
-                                                                    n.enabled)
+      gmlp_params = gmlp_lib.from_config(n, name='gmlp').parameters(
+          gmlp_lib.input_width(n, gmlp_lib.mapped_channels(n)), n.enabled)
       gmlp = gmlp_lib.from_config(n)
       density_fn = functools.partial(gmlp_lib.density_fn, gmlp, gmlp_params)
       field_fn = functools.partial(gmlp_lib.field_fn, gmlp, gmlp_params)
@@ -338,6 +359,12 @@ class NeRFDet(nn.Module):
                     distortion=out['distortion'], weights=out['weights'], t=out['t'])
       if fine_u is not None:
         result['coarse_rgb'] = out['coarse_rgb']
+      if n.view_depth_scale > 0:
+        # The sources' depth maps against the true surface points of the rays (where the target has depth).
+        surface = rays['origins'] + rays['depth'][:, None] * rays['directions']
+        error, n_views = lifting.view_depth_error(surface, feats[..., -1], w2c, intr, images.shape[1:3], stride)
+        result['view_depth_error'] = error
+        result['view_depth_seen'] = (n_views > 0) & (rays['depth'] > 0)
       return result
 
     return jax.vmap(one_scene)(
