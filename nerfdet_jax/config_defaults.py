@@ -167,10 +167,10 @@ def base_config() -> ml_collections.ConfigDict:
                                         # exp(-((z_v - D_v) / s)^2) of each point's depth z_v in view v, s this
                                         # scale in metres: how well the point agrees with what each source's 2D
                                         # features say about depth (`lifting.view_statistics`; original: 0, none)
-  n.view_depth_weight = 0.0             # with view_depth_scale > 0 and depth_supervision: the weight of the L1
+  n.view_depth_weight = 0.0             # with view_depth_scale > 0 and data.use_depth: the weight of the L1
                                         # between D and the depth, in each source, of the true surface points of
-                                        # the training rays (`objective.view_depth_error`); 0: D learns through
-                                        # the field only (the error is logged either way)
+                                        # the training rays (`lifting.view_depth_error`); 0: D learns through
+                                        # the field only (the error is logged either way, as 'view_depth')
   n.context_layers = 3                  # 3x3x3 convolutions of the context CNN (receptive field 2 x layers + 1
                                         # lattice points per axis)
   n.context_subdivision = 1             # lattice points per detector voxel edge (1: the detector's grid)

@@ -196,11 +196,11 @@ class NeRFDet(nn.Module):
         raise errors.ConfigError(
             f'config.nerf.color_sharpness={n.color_sharpness} weights the sources of lifting.view_statistics; '
             'set it to 0 with config.model.original.ray_statistics.')
-      # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
       if n.view_depth_scale > 0 and (original.voxel_statistics or original.ray_statistics):
         raise errors.ConfigError(
             f'config.nerf.view_depth_scale={n.view_depth_scale} reads the statistics of lifting.view_statistics; '
             'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
+      # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
       if n.feature_channels > 0:
         mapping = nn.Dense(n.feature_channels, name='mapping')
         mapped = mapping(scaled_gradient(p2, n.feature_grad_scale))
