@@ -205,10 +205,11 @@ def test_view_depth_map_feeds_the_field_and_learns_from_both_losses(root):
                                  capture_intermediates=lambda mdl, _: mdl.name == 'view_depth')
     return objective.compute_losses(outputs, batch, config), (outputs['nerf'], state['intermediates'])
 
+  bias = np.log(np.expm1(2.8))                  # softplus^-1 of the 2.8 m a fresh map lies beyond the near plane
   fresh = jax.jit(terms_of)(variables['params'])[1][1]['view_depth']['__call__'][0]
-  np.testing.assert_allclose(n.near + np.logaddexp(0.0, np.asarray(fresh, np.float64) + 2.73725), 3.0, rtol=1e-4)
+  np.testing.assert_allclose(n.near + np.logaddexp(0.0, np.asarray(fresh, np.float64) + bias), 3.0, rtol=1e-4)
   terms, (rays, captured) = jax.jit(terms_of)(params)
-  maps = n.near + np.logaddexp(0.0, np.asarray(captured['view_depth']['__call__'][0][..., 0], np.float64) + 2.73725)
+  maps = n.near + np.logaddexp(0.0, np.asarray(captured['view_depth']['__call__'][0][..., 0], np.float64) + bias)
   assert maps.min() > n.near and maps.std() > 0.05
   seen, truth = np.asarray(rays['view_depth_seen'][0]), np.asarray(rays['target_depth'][0])
   assert seen.sum() > 0 and np.all(truth[seen] > 0)

@@ -107,9 +107,10 @@ def scaled_gradient(x: jax.Array, scale: float) -> jax.Array:
   return scale * x + (1.0 - scale) * jax.lax.stop_gradient(x)
 
 
-# softplus(VIEW_DEPTH_BIAS) = 2.8: a fresh view depth map lies 2.8 m beyond the near plane (3 m from the camera
-# at the default 0.2 m, about the rooms' typical depth).
-VIEW_DEPTH_BIAS = 2.73725
+# A fresh view depth map lies VIEW_DEPTH_START metres beyond the near plane (3 m from the camera at the default
+# 0.2 m, about the rooms' typical depth): the bias is softplus^-1 of it.
+VIEW_DEPTH_START = 2.8
+VIEW_DEPTH_BIAS = float(np.log(np.expm1(VIEW_DEPTH_START)))
 
 
 def view_depth_map(raw: jax.Array, near: float) -> jax.Array:
