@@ -4,6 +4,7 @@ Train + evaluate:  python train.py                    (this config, workdir runs
                    python train.py --config=configs/synthetic.py:baseline   (no NeRF branch, same budget)
                    python train.py --config=configs/synthetic.py:per_point  (the previous default's NeRF branch)
                    python train.py --config=configs/synthetic.py:epochs12   (the earlier 12-epoch schedule)
+                   python train.py --config=configs/synthetic.py:epochs28   (twice the steps: the longer reference)
 Tests:             --config=configs/synthetic.py:tiny  (a few seconds a step)
 Evaluate:          python eval.py --ckpt=runs/synthetic
 
@@ -102,7 +103,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.eval.nvs_nearest_sources = 20
 
   return apply_variants(c, arg, 'configs/synthetic.py', {'tiny': _tiny, 'oriented': _oriented,
-                                                         'per_point': _per_point, 'epochs12': _epochs12})
+                                                         'per_point': _per_point, 'epochs12': _epochs12,
+                                                         'epochs28': _epochs28})
 
 
 def _epochs12(c: ml_collections.ConfigDict) -> None:
@@ -111,6 +113,15 @@ def _epochs12(c: ml_collections.ConfigDict) -> None:
   c.optim.epochs = 12
   c.optim.decay_epochs = (8, 11)
   c.train.eval_every_epochs = 4
+
+
+def _epochs28(c: ml_collections.ConfigDict) -> None:
+  """Twice the default's steps (28 epochs, 1344 steps, the rate / 10 at epochs 20 and 26: the default's 10 and 13
+  doubled), evaluated once at the end: the longer reference schedule, on which the detector is much nearer
+  convergence (seed 0: +7 to +12 points of mAP@0.25 over 14 epochs). It takes 27-55 min on 2 cores, past
+  `make train`'s 30; the README's 28-epoch tables were trained with it."""
+  c.optim.epochs = 28
+  c.optim.decay_epochs = (20, 26)
 
 
 def _per_point(c: ml_collections.ConfigDict) -> None:

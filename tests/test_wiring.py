@@ -616,10 +616,15 @@ def test_nerf_variants_switch_between_the_original_and_the_learning_branch(root)
   depth_12 = config_utils.load_config('configs/synthetic.py:depth,epochs12')
   assert schedule(depth_12) == (12, (8, 11), 4, True)
   assert depth_12.nerf.depth_supervision and depth_12.nerf.context_channels == 16
+  # `epochs28` doubles the default's schedule, combined with any other variant (here `:baseline`, whose NeRF
+  # branch stays off).
+  baseline_28 = config_utils.load_config('configs/synthetic.py:baseline,epochs28')
+  assert schedule(baseline_28) == (28, (20, 26), 0, True)
+  assert not baseline_28.nerf.enabled and baseline_28.seed == synthetic_default.seed
   # An unknown name is refused with every known one listed: the common variants and the file's own.
   with pytest.raises(errors.ConfigError, match="Unknown variant 'tinny'") as refused:
     config_utils.load_config('configs/synthetic.py:tinny')
-  for name in (*config_defaults.COMMON_VARIANTS, 'tiny', 'per_point', 'epochs12'):
+  for name in (*config_defaults.COMMON_VARIANTS, 'tiny', 'per_point', 'epochs12', 'epochs28'):
     assert name in str(refused.value), name
 
 
