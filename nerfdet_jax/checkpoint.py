@@ -47,7 +47,7 @@ MODEL_PREFIXES = ('model.', 'nerf.', 'data.class_names', 'data.image_size')
 # Fields under MODEL_PREFIXES that only weigh or shape the training loss: the weights compute the same outputs
 # whatever they are, so a --config given to evaluate or export a run may differ there.
 LOSS_ONLY_FIELDS = tuple(f'nerf.{name}' for name in (
-    'depth_supervision', 'photometric_weight', 'photometric_loss', 'depth_weight', 'depth_loss',
+    'depth_supervision', 'photometric_weight', 'photometric_loss', 'depth_weight', 'depth_loss', 'depth_error',
     'distortion_weight', 'coarse_weight', 'feature_grad_scale', 'opacity_grad_scale', 'n_rays', 'view_depth_weight'))
 # Saved configs of older runs: fields that moved (old name -> new name) and fields now derived from others.
 _MOVED_FIELDS = {f'{section}.{name}': f'runtime.{name}' for section, names in (

@@ -138,6 +138,8 @@ def base_config() -> ml_collections.ConfigDict:
                                         # rendered, expected depth) or 'weights' (the weights' mean distance from
                                         # the true depth, met only by weights on the surface; losses.
                                         # weights_depth_loss)
+  n.depth_error = 'l1'                  # the distance either scores: 'l1' (metres, the original's) or 'l2'
+                                        # (square metres: a ray weighs by its error, as in the RMSE reported)
   n.distortion_weight = 0.0             # mip-NeRF 360's distortion loss on the ray weights, per metre
                                         # (`rendering.distortion`; the original has none: 0)
   n.render_chunk = 2048                 # rays per chunk when rendering whole images at evaluation
@@ -310,7 +312,7 @@ def _nerf_original(c: ml_collections.ConfigDict) -> None:
   n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
   n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
   n.contrast_radius, n.photometric_loss, n.context_channels, n.color_sharpness = 0, 'l2', 0, 0.0
-  n.depth_loss = 'expected'
+  n.depth_loss, n.depth_error = 'expected', 'l1'
   c.optim.nerf_lr_mult = 1.0            # the original trains every parameter at one rate
   c.eval.nvs_color_sharpness = -1.0     # and renders its C-MLP colour (no image-based colour to weight)
   c.model.opacity_floor = 0.0

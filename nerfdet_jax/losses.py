@@ -165,28 +165,36 @@ def masked_mean(values: Array, mask: Array) -> Array:
   return jnp.sum(jnp.where(weight > 0, weight * values.astype(jnp.float32), 0.0)) / (jnp.sum(weight) + 1e-6)
 
 
-def depth_loss(pred_depth: Array, target_depth: Array, mask: Array) -> Array:
-  """Masked L1 depth loss: sum_r m_r |pred_r - gt_r| / (sum_r m_r + 1e-6).
+def depth_loss(pred_depth: Array, target_depth: Array, mask: Array, kind: str = 'l1') -> Array:
+  """Masked depth loss: sum_r m_r e(pred_r - gt_r) / (sum_r m_r + 1e-6), e = |.| ('l1', the original's) or
+  (.)^2 ('l2', in square metres: it weighs a ray by its error, where the L1 weighs every ray alike).
 
   Args:
     pred_depth: [R] rendered depth, metres (camera z).
     target_depth: [R] sensor depth, metres.
     mask: [R] bool / float; should already exclude target_depth <= 0 (missing depth).
+    kind: 'l1' or 'l2'.
 
   Returns:
     scalar float32; 0 when every ray is masked.
   """
-  return masked_mean(jnp.abs(pred_depth.astype(jnp.float32) - target_depth.astype(jnp.float32)), mask)
+  if kind not in _CHANNEL_ERRORS:
+    raise ValueError(f'Unknown depth error {kind!r}; known: {", ".join(DEPTH_ERRORS)}.')
+  # A masked ray's target (e.g. NaN where a sensor has none) reaches neither the value nor the gradient.
+  target = jnp.where(jnp.asarray(mask, jnp.float32) > 0, target_depth.astype(jnp.float32), 0.0)
+  return masked_mean(_CHANNEL_ERRORS[kind](pred_depth.astype(jnp.float32) - target), mask)
 
 
 # How `config.nerf.depth_loss` measures a ray's rendered depth against its true depth (`depth_loss`,
 # `weights_depth_loss`).
 DEPTH_KINDS = ('expected', 'weights')
+# How `config.nerf.depth_error` measures a distance in either: 'l1' (the original's) or 'l2'.
+DEPTH_ERRORS = tuple(_CHANNEL_ERRORS)
 
 
-def weights_depth_loss(weights: Array, t: Array, target_depth: Array, mask: Array) -> Array:
+def weights_depth_loss(weights: Array, t: Array, target_depth: Array, mask: Array, kind: str = 'l1') -> Array:
   """Masked mean over rays of the weights' mean distance from the true depth:
-  sum_i w_i |t_i - gt| / (sum_i w_i + 1e-3), in metres.
+  sum_i w_i e(t_i - gt) / (sum_i w_i + 1e-3), e = |.| ('l1', metres) or (.)^2 ('l2', square metres).
 
   The L1 of the expected depth (`depth_loss`) is met by weights spread on both sides of the surface, whose
   mean lands on it; this one is met only by weights on the surface (by Jensen's inequality it is never below
@@ -198,14 +206,17 @@ def weights_depth_loss(weights: Array, t: Array, target_depth: Array, mask: Arra
     t: [R, S] or [S] their sample depths, metres (camera z).
     target_depth: [R] true depth, metres.
     mask: [R] bool / float; should already exclude target_depth <= 0.
+    kind: 'l1' or 'l2'.
 
   Returns:
     scalar float32; 0 when every ray is masked.
   """
+  if kind not in _CHANNEL_ERRORS:
+    raise ValueError(f'Unknown depth error {kind!r}; known: {", ".join(DEPTH_ERRORS)}.')
   weights = weights.astype(jnp.float32)
   t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), weights.shape)
   # A masked ray's target (e.g. NaN where a sensor has none) reaches neither the value nor the gradient.
   target = jnp.where(jnp.asarray(mask, jnp.float32) > 0, target_depth.astype(jnp.float32), 0.0)
-  distance = jnp.abs(t - target[:, None])
+  distance = _CHANNEL_ERRORS[kind](t - target[:, None])
   per_ray = jnp.sum(weights * distance, axis=-1) / (jnp.sum(weights, axis=-1) + 1e-3)
   return masked_mean(per_ray, mask)

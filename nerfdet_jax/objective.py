@@ -88,11 +88,15 @@ def compute_losses(outputs: dict, batch: dict, config: ml_collections.ConfigDict
       if n.depth_loss not in losses.DEPTH_KINDS:
         raise errors.ConfigError(f'config.nerf.depth_loss must be one of {losses.DEPTH_KINDS}, got '
                                  f'{n.depth_loss!r}.')
+      if n.depth_error not in losses.DEPTH_ERRORS:
+        raise errors.ConfigError(f'config.nerf.depth_error must be one of {losses.DEPTH_ERRORS}, got '
+                                 f'{n.depth_error!r}.')
       if n.depth_loss == 'weights':
-        depth = jax.vmap(losses.weights_depth_loss)(rays['weights'], rays['t'], rays['target_depth'],
-                                                    rays['valid'])
+        weights_loss = functools.partial(losses.weights_depth_loss, kind=n.depth_error)
+        depth = jax.vmap(weights_loss)(rays['weights'], rays['t'], rays['target_depth'], rays['valid'])
       else:
-        depth = jax.vmap(losses.depth_loss)(rays['depth'], rays['target_depth'], rays['valid'])
+        expected_loss = functools.partial(losses.depth_loss, kind=n.depth_error)
+        depth = jax.vmap(expected_loss)(rays['depth'], rays['target_depth'], rays['valid'])
       terms['depth'] = jnp.mean(depth)
       total = total + n.depth_weight * terms['depth']
     if 'view_depth_error' in rays:

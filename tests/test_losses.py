@@ -249,6 +249,30 @@ def test_training_objective_takes_the_configured_photometric_loss():
     objective.compute_losses({'nerf': rays}, {}, config)
 
 
+def test_squared_depth_errors_closed_forms_and_gradients():
+  """kind='l2': the squared distance, its gradient 2 m (pred - gt) / sum m, a masked NaN target reaching neither
+  the value nor the gradient; the weights' squared distance by hand; an unknown kind refused."""
+  pred = np.array([1.0, 2.0, 3.0, 0.5], np.float32)
+  target = np.array([1.5, 0.0, 2.0, np.nan], np.float32)
+  mask = np.array([1.0, 0.0, 1.0, 0.0], np.float32)
+  value, grad = jax.value_and_grad(losses.depth_loss)(pred, target, mask, 'l2')
+  np.testing.assert_allclose(value, (0.25 + 1.0) / (2 + 1e-6), rtol=1e-5)
+  np.testing.assert_allclose(grad, [2 * -0.5 / 2, 0, 2 * 1.0 / 2, 0], rtol=1e-5)
+  # The L1 of the same rays is the original's default, and unchanged by the masked NaN.
+  np.testing.assert_allclose(losses.depth_loss(pred, target, mask), (0.5 + 1.0) / (2 + 1e-6), rtol=1e-5)
+  assert np.isfinite(jax.grad(losses.depth_loss)(pred, target, mask)).all()
+  # The weights at 2 and 4 m, evenly, truth 3 m: each 1 m away -> 1 in either error; all at 2 m, truth 2.5 m:
+  # 0.5 m -> 0.25 squared.
+  t = np.array([1.0, 2.0, 3.0, 4.0], np.float32)
+  weights = np.array([[0.0, 0.4, 0.0, 0.4], [0.0, 0.9, 0.0, 0.0]], np.float32)
+  both = np.ones(2, bool)
+  np.testing.assert_allclose(losses.weights_depth_loss(weights, t, np.array([3.0, 2.5], np.float32), both, 'l2'),
+                             (0.8 / (0.8 + 1e-3) + 0.9 * 0.25 / (0.9 + 1e-3)) / (2 + 1e-6), rtol=1e-5)
+  for fn, args in [(losses.depth_loss, (pred, target, mask)), (losses.weights_depth_loss, (weights, t, t[:2], both))]:
+    with pytest.raises(ValueError, match="Unknown depth error 'huber'"):
+      fn(*args, kind='huber')
+
+
 def test_weights_depth_loss_closed_forms_and_gradient():
   t = np.array([1.0, 2.0, 3.0, 4.0], np.float32)
   # Ray 0: all its weight at 2 m, truth 2.5 m -> 0.5 (the expected depth's L1 is 0.5 too).

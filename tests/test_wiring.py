@@ -17,6 +17,7 @@ from nerfdet_jax import eval_lib
 from nerfdet_jax import novel_views
 from nerfdet_jax import geometry
 from nerfdet_jax import lifting
+from nerfdet_jax import losses
 from nerfdet_jax import metrics
 from nerfdet_jax import objective
 from nerfdet_jax import targets as targets_lib
@@ -294,6 +295,40 @@ def test_weights_depth_loss_scores_the_models_weights_and_reaches_only_the_densi
     assert _abs_sum(grads['gmlp'][name]) == 0, f'the depth term reaches the colour layer {name}'
   with pytest.raises(errors.ConfigError, match="config.nerf.depth_loss must be one of .* got 'median'"):
     objective.compute_losses({'nerf': rays}, batch, _tiny(root, 'depth', **{'nerf.depth_loss': 'median'}))
+
+
+def test_squared_depth_error_scores_the_models_rays_in_both_depth_losses(root):
+  """`nerf.depth_error='l2'`: the depth term is the mean over the valid rays of the squared distance, recomputed in
+  numpy from the rays the model returns, for the expected depth and for the weights; it still reaches the density
+  layers and no colour layer; an unknown error is refused by name."""
+  batch = _batch(_tiny(root, 'depth'))
+  key = jax.random.key(5)
+  for kind in losses.DEPTH_KINDS:
+    config = _tiny(root, 'depth', **{'nerf.depth_loss': kind, 'nerf.depth_error': 'l2'})
+    model = train_lib.create_model(config)
+    variables = train_lib.init_variables(config, model)
+
+    def depth_term(params):
+      outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
+                               rngs={'nerf': key}, mutable=['batch_stats'])
+      return objective.compute_losses(outputs, batch, config)['depth'], outputs['nerf']
+
+    (term, rays), grads = jax.jit(jax.value_and_grad(depth_term, has_aux=True))(variables['params'])
+    rays = jax.tree.map(np.asarray, rays)
+    valid, truth = rays['valid'][0], rays['target_depth'][0].astype(np.float64)
+    assert valid.sum() > 0
+    if kind == 'weights':
+      w, t = rays['weights'][0].astype(np.float64), rays['t'][0].astype(np.float64)
+      per_ray = (w * (t - truth[:, None]) ** 2).sum(-1) / (w.sum(-1) + 1e-3)
+    else:
+      per_ray = (rays['depth'][0].astype(np.float64) - truth) ** 2
+    np.testing.assert_allclose(float(term), per_ray[valid].mean(), rtol=1e-4)
+    for name in DENSITY_ONLY:
+      assert _abs_sum(grads['gmlp'][name]) > 0, f'the squared depth term ({kind}) does not reach {name}'
+    for name in COLOUR_LAYERS:
+      assert _abs_sum(grads['gmlp'][name]) == 0, f'the squared depth term ({kind}) reaches the colour layer {name}'
+  with pytest.raises(errors.ConfigError, match="config.nerf.depth_error must be one of .* got 'huber'"):
+    objective.compute_losses({'nerf': rays}, batch, _tiny(root, 'depth', **{'nerf.depth_error': 'huber'}))
 
 
 @pytest.mark.parametrize('variant', [{}, {'nerf.variance_scale': 50.0, 'nerf.alpha_spacing': True,
