@@ -260,15 +260,10 @@ def test_total_is_the_weighted_sum_of_its_terms(root):
   np.testing.assert_allclose(float(terms['total']), float(want), rtol=1e-6)
 
 
-def test_weights_depth_loss_scores_the_models_weights_and_reaches_only_the_density(root):
-  """`nerf.depth_loss='weights'`: the depth term is the weights' mean distance from the true depth, recomputed in
-  numpy from the rays the model returns (their weights sum to the rays' opacity, their depths are the stratified
-  samples), never below the expected depth's L1; alone it trains the density layers and no colour layer."""
-  config = _tiny(root, 'depth', **{'nerf.depth_loss': 'weights'})
+def _depth_term(config, batch, key):
+  """The depth term of a training apply of a fresh model: (term, the rays it scored as numpy, its gradient)."""
   model = train_lib.create_model(config)
   variables = train_lib.init_variables(config, model)
-  batch = _batch(config)
-  key = jax.random.key(3)
 
   def depth_term(params):
     outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
@@ -276,7 +271,23 @@ def test_weights_depth_loss_scores_the_models_weights_and_reaches_only_the_densi
     return objective.compute_losses(outputs, batch, config)['depth'], outputs['nerf']
 
   (term, rays), grads = jax.jit(jax.value_and_grad(depth_term, has_aux=True))(variables['params'])
-  rays = jax.tree.map(np.asarray, rays)
+  return term, jax.tree.map(np.asarray, rays), grads
+
+
+def _assert_density_only(grads, what):
+  for name in DENSITY_ONLY:
+    assert _abs_sum(grads['gmlp'][name]) > 0, f'{what} does not reach {name}'
+  for name in COLOUR_LAYERS:
+    assert _abs_sum(grads['gmlp'][name]) == 0, f'{what} reaches the colour layer {name}'
+
+
+def test_weights_depth_loss_scores_the_models_weights_and_reaches_only_the_density(root):
+  """`nerf.depth_loss='weights'`: the depth term is the weights' mean distance from the true depth, recomputed in
+  numpy from the rays the model returns (their weights sum to the rays' opacity, their depths are the stratified
+  samples), never below the expected depth's L1; alone it trains the density layers and no colour layer."""
+  config = _tiny(root, 'depth', **{'nerf.depth_loss': 'weights'})
+  batch = _batch(config)
+  term, rays, grads = _depth_term(config, batch, jax.random.key(3))
   n = config.nerf
   assert rays['t'].shape == rays['weights'].shape == (1, n.n_rays, n.n_samples)
   bins = np.linspace(n.near, n.far, n.n_samples)
@@ -289,10 +300,7 @@ def test_weights_depth_loss_scores_the_models_weights_and_reaches_only_the_densi
   np.testing.assert_allclose(float(term), per_ray[valid].mean(), rtol=1e-4)
   expected_l1 = np.abs(rays['depth'][0] - truth) * w.sum(-1) / (w.sum(-1) + 1e-3)
   assert np.all(per_ray[valid] >= expected_l1[valid] - 1e-4) and float(term) > expected_l1[valid].mean()
-  for name in DENSITY_ONLY:
-    assert _abs_sum(grads['gmlp'][name]) > 0, f'the depth term does not reach {name}'
-  for name in COLOUR_LAYERS:
-    assert _abs_sum(grads['gmlp'][name]) == 0, f'the depth term reaches the colour layer {name}'
+  _assert_density_only(grads, 'the depth term')
   with pytest.raises(errors.ConfigError, match="config.nerf.depth_loss must be one of .* got 'median'"):
     objective.compute_losses({'nerf': rays}, batch, _tiny(root, 'depth', **{'nerf.depth_loss': 'median'}))
 
@@ -302,19 +310,9 @@ def test_squared_depth_error_scores_the_models_rays_in_both_depth_losses(root):
   numpy from the rays the model returns, for the expected depth and for the weights; it still reaches the density
   layers and no colour layer; an unknown error is refused by name."""
   batch = _batch(_tiny(root, 'depth'))
-  key = jax.random.key(5)
   for kind in losses.DEPTH_KINDS:
     config = _tiny(root, 'depth', **{'nerf.depth_loss': kind, 'nerf.depth_error': 'l2'})
-    model = train_lib.create_model(config)
-    variables = train_lib.init_variables(config, model)
-
-    def depth_term(params):
-      outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
-                               rngs={'nerf': key}, mutable=['batch_stats'])
-      return objective.compute_losses(outputs, batch, config)['depth'], outputs['nerf']
-
-    (term, rays), grads = jax.jit(jax.value_and_grad(depth_term, has_aux=True))(variables['params'])
-    rays = jax.tree.map(np.asarray, rays)
+    term, rays, grads = _depth_term(config, batch, jax.random.key(5))
     valid, truth = rays['valid'][0], rays['target_depth'][0].astype(np.float64)
     assert valid.sum() > 0
     if kind == 'weights':
@@ -323,10 +321,7 @@ def test_squared_depth_error_scores_the_models_rays_in_both_depth_losses(root):
     else:
       per_ray = (rays['depth'][0].astype(np.float64) - truth) ** 2
     np.testing.assert_allclose(float(term), per_ray[valid].mean(), rtol=1e-4)
-    for name in DENSITY_ONLY:
-      assert _abs_sum(grads['gmlp'][name]) > 0, f'the squared depth term ({kind}) does not reach {name}'
-    for name in COLOUR_LAYERS:
-      assert _abs_sum(grads['gmlp'][name]) == 0, f'the squared depth term ({kind}) reaches the colour layer {name}'
+    _assert_density_only(grads, f'the squared depth term ({kind})')
   with pytest.raises(errors.ConfigError, match="config.nerf.depth_error must be one of .* got 'huber'"):
     objective.compute_losses({'nerf': rays}, batch, _tiny(root, 'depth', **{'nerf.depth_error': 'huber'}))
 
