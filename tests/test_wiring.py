@@ -260,18 +260,20 @@ def test_total_is_the_weighted_sum_of_its_terms(root):
   np.testing.assert_allclose(float(terms['total']), float(want), rtol=1e-6)
 
 
-def _depth_term(config, batch, key):
-  """The depth term of a training apply of a fresh model: (term, the rays it scored as numpy, its gradient)."""
-  model = train_lib.create_model(config)
-  variables = train_lib.init_variables(config, model)
+def _depth_terms(configs, batch, key):
+  """The depth terms that `configs` (one model: they differ in loss-only fields) compute on one training apply of a
+  fresh model, traced and compiled once: (the terms, the rays they scored as numpy, their gradients), a list each."""
+  model = train_lib.create_model(configs[0])
+  variables = train_lib.init_variables(configs[0], model)
 
-  def depth_term(params):
+  def depth_terms(params):
     outputs, _ = model.apply({'params': params, 'batch_stats': variables['batch_stats']}, batch, train=True,
                              rngs={'nerf': key}, mutable=['batch_stats'])
-    return objective.compute_losses(outputs, batch, config)['depth'], outputs['nerf']
+    terms = [objective.compute_losses(outputs, batch, config)['depth'] for config in configs]
+    return terms, (terms, outputs['nerf'])
 
-  (term, rays), grads = jax.jit(jax.value_and_grad(depth_term, has_aux=True))(variables['params'])
-  return term, jax.tree.map(np.asarray, rays), grads
+  grads, (terms, rays) = jax.jit(jax.jacrev(depth_terms, has_aux=True))(variables['params'])
+  return terms, jax.tree.map(np.asarray, rays), grads
 
 
 def _assert_density_only(grads, what):
@@ -287,7 +289,7 @@ def test_weights_depth_loss_scores_the_models_weights_and_reaches_only_the_densi
   samples), never below the expected depth's L1; alone it trains the density layers and no colour layer."""
   config = _tiny(root, 'depth', **{'nerf.depth_loss': 'weights'})
   batch = _batch(config)
-  term, rays, grads = _depth_term(config, batch, jax.random.key(3))
+  (term,), rays, (grads,) = _depth_terms([config], batch, jax.random.key(3))
   n = config.nerf
   assert rays['t'].shape == rays['weights'].shape == (1, n.n_rays, n.n_samples)
   bins = np.linspace(n.near, n.far, n.n_samples)
@@ -310,18 +312,16 @@ def test_squared_depth_error_scores_the_models_rays_in_both_depth_losses(root):
   numpy from the rays the model returns, for the expected depth and for the weights; it still reaches the density
   layers and no colour layer; an unknown error is refused by name."""
   batch = _batch(_tiny(root, 'depth'))
-  for kind in losses.DEPTH_KINDS:
-    config = _tiny(root, 'depth', **{'nerf.depth_loss': kind, 'nerf.depth_error': 'l2'})
-    term, rays, grads = _depth_term(config, batch, jax.random.key(5))
-    valid, truth = rays['valid'][0], rays['target_depth'][0].astype(np.float64)
-    assert valid.sum() > 0
-    if kind == 'weights':
-      w, t = rays['weights'][0].astype(np.float64), rays['t'][0].astype(np.float64)
-      per_ray = (w * (t - truth[:, None]) ** 2).sum(-1) / (w.sum(-1) + 1e-3)
-    else:
-      per_ray = (rays['depth'][0].astype(np.float64) - truth) ** 2
-    np.testing.assert_allclose(float(term), per_ray[valid].mean(), rtol=1e-4)
-    _assert_density_only(grads, f'the squared depth term ({kind})')
+  configs = [_tiny(root, 'depth', **{'nerf.depth_loss': kind, 'nerf.depth_error': 'l2'}) for kind in losses.DEPTH_KINDS]
+  terms, rays, grads = _depth_terms(configs, batch, jax.random.key(5))
+  valid, truth = rays['valid'][0], rays['target_depth'][0].astype(np.float64)
+  assert valid.sum() > 0
+  w, t = rays['weights'][0].astype(np.float64), rays['t'][0].astype(np.float64)
+  per_ray = {'weights': (w * (t - truth[:, None]) ** 2).sum(-1) / (w.sum(-1) + 1e-3),
+             'expected': (rays['depth'][0].astype(np.float64) - truth) ** 2}
+  for kind, term, grad in zip(losses.DEPTH_KINDS, terms, grads):
+    np.testing.assert_allclose(float(term), per_ray[kind][valid].mean(), rtol=1e-4)
+    _assert_density_only(grad, f'the squared depth term ({kind})')
   with pytest.raises(errors.ConfigError, match="config.nerf.depth_error must be one of .* got 'huber'"):
     objective.compute_losses({'nerf': rays}, batch, _tiny(root, 'depth', **{'nerf.depth_error': 'huber'}))
 
