@@ -118,8 +118,9 @@ def _epochs12(c: ml_collections.ConfigDict) -> None:
 def _epochs28(c: ml_collections.ConfigDict) -> None:
   """Twice the default's steps (28 epochs, 1344 steps, the rate / 10 at epochs 20 and 26: the default's 10 and 13
   doubled), evaluated once at the end: the longer reference schedule, on which the detector is much nearer
-  convergence (seed 0: +7 to +12 points of mAP@0.25 over 14 epochs). It takes 27-55 min on 2 cores, past
-  `make train`'s 30; the README's 28-epoch tables were trained with it."""
+  convergence (seed 0: +7 to +12 points of mAP@0.25 over 14 epochs). It took 42-55 min on 2 cores on slower
+  evenings (about 27 expected at the faster days' 1 step/s), past `make train`'s 30; the README's 28-epoch rows
+  use it."""
   c.optim.epochs = 28
   c.optim.decay_epochs = (20, 26)
 
