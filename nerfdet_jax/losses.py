@@ -131,9 +131,23 @@ def detection_losses(cls_logits: Array, ctr_logits: Array, distances: Array, poi
   return {'cls': cls, 'centerness': ctr, 'bbox': bbox, 'n_pos': n_pos}
 
 
-# The per-channel error of each photometric kind (summed over R, G, B per ray).
-_CHANNEL_ERRORS = {'l2': jnp.square, 'l1': jnp.abs}
-PHOTOMETRIC_KINDS = tuple(_CHANNEL_ERRORS)
+# The elementwise error of each kind: the photometric loss sums it over R, G, B per ray, the depth losses take it
+# of a distance in metres.
+_ERRORS = {'l2': jnp.square, 'l1': jnp.abs}
+PHOTOMETRIC_KINDS = tuple(_ERRORS)
+
+
+def _error(kind: str, what: str):
+  """The elementwise error function of `kind`; an unknown kind is a ValueError naming `what` and the known ones."""
+  if kind not in _ERRORS:
+    raise ValueError(f'Unknown {what} {kind!r}; known: {", ".join(_ERRORS)}.')
+  return _ERRORS[kind]
+
+
+def _masked_targets(target: Array, mask: Array) -> Array:
+  """float32 targets with the masked entries at 0: a masked target (e.g. NaN where a sensor has none) then reaches
+  neither a loss's value nor its gradient (masked_mean alone keeps it out of the value only)."""
+  return jnp.where(jnp.asarray(mask, jnp.float32) > 0, target.astype(jnp.float32), 0.0)
 
 
 def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array, kind: str = 'l2') -> Array:
@@ -152,10 +166,9 @@ def photometric_loss(pred_rgb: Array, target_rgb: Array, mask: Array, kind: str 
   Returns:
     scalar float32; 0 when every ray is masked.
   """
-  if kind not in _CHANNEL_ERRORS:
-    raise ValueError(f'Unknown photometric loss {kind!r}; known: {", ".join(PHOTOMETRIC_KINDS)}.')
+  channel_error = _error(kind, 'photometric loss')
   error = pred_rgb.astype(jnp.float32) - target_rgb.astype(jnp.float32)
-  return masked_mean(jnp.sum(_CHANNEL_ERRORS[kind](error), axis=-1), mask)
+  return masked_mean(jnp.sum(channel_error(error), axis=-1), mask)
 
 
 def masked_mean(values: Array, mask: Array) -> Array:
@@ -178,18 +191,15 @@ def depth_loss(pred_depth: Array, target_depth: Array, mask: Array, kind: str = 
   Returns:
     scalar float32; 0 when every ray is masked.
   """
-  if kind not in _CHANNEL_ERRORS:
-    raise ValueError(f'Unknown depth error {kind!r}; known: {", ".join(DEPTH_ERRORS)}.')
-  # A masked ray's target (e.g. NaN where a sensor has none) reaches neither the value nor the gradient.
-  target = jnp.where(jnp.asarray(mask, jnp.float32) > 0, target_depth.astype(jnp.float32), 0.0)
-  return masked_mean(_CHANNEL_ERRORS[kind](pred_depth.astype(jnp.float32) - target), mask)
+  error = _error(kind, 'depth error')
+  return masked_mean(error(pred_depth.astype(jnp.float32) - _masked_targets(target_depth, mask)), mask)
 
 
 # How `config.nerf.depth_loss` measures a ray's rendered depth against its true depth (`depth_loss`,
 # `weights_depth_loss`).
 DEPTH_KINDS = ('expected', 'weights')
 # How `config.nerf.depth_error` measures a distance in either: 'l1' (the original's) or 'l2'.
-DEPTH_ERRORS = tuple(_CHANNEL_ERRORS)
+DEPTH_ERRORS = tuple(_ERRORS)
 
 
 def weights_depth_loss(weights: Array, t: Array, target_depth: Array, mask: Array, kind: str = 'l1') -> Array:
@@ -211,12 +221,9 @@ def weights_depth_loss(weights: Array, t: Array, target_depth: Array, mask: Arra
   Returns:
     scalar float32; 0 when every ray is masked.
   """
-  if kind not in _CHANNEL_ERRORS:
-    raise ValueError(f'Unknown depth error {kind!r}; known: {", ".join(DEPTH_ERRORS)}.')
+  error = _error(kind, 'depth error')
   weights = weights.astype(jnp.float32)
   t = jnp.broadcast_to(jnp.asarray(t, jnp.float32), weights.shape)
-  # A masked ray's target (e.g. NaN where a sensor has none) reaches neither the value nor the gradient.
-  target = jnp.where(jnp.asarray(mask, jnp.float32) > 0, target_depth.astype(jnp.float32), 0.0)
-  distance = _CHANNEL_ERRORS[kind](t - target[:, None])
+  distance = error(t - _masked_targets(target_depth, mask)[:, None])
   per_ray = jnp.sum(weights * distance, axis=-1) / (jnp.sum(weights, axis=-1) + 1e-3)
   return masked_mean(per_ray, mask)
