@@ -163,6 +163,11 @@ def _tiny(c: ml_collections.ConfigDict) -> None:
   m.n_voxels = (16, 16, 8)
   m.voxel_size = (0.4, 0.4, 0.4)
   m.neck_channels = 16
+  # XLA's own 3D convolution: at this volume's size the loss and gradients compile in 25 s instead of the CPU
+  # Winograd / im2col's ('auto') 29 s and run in 0.5-0.6 s instead of 0.46 s (2 cores, beside a training); the
+  # compile is what the tests spend. The implementations compute the same function (tests/test_layers.py,
+  # tests/test_neck3d.py).
+  m.conv3d_impl = 'xla'
   # The per-point field at one learning rate, rendered with the plain mean colour (the tests of the context, the
   # NeRF rate and the colour sharpness turn them on where they test them).
   _per_point(c)
