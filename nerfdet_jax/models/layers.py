@@ -41,6 +41,11 @@ import numpy as np
 Array = jnp.ndarray
 
 CONV_IMPLS = ('xla', 'slices', 'stack2d', 'im2col', 'taps', 'winograd', 'winograd4')
+
+# conv2d and conv3d are compiled as one program per shape and settings: inside a jitted model they are inlined as
+# any other function; run op by op (an eager model.apply) each is one dispatch instead of the hundreds of slices
+# and adds of a Winograd transform.
+_jit_per_shape = functools.partial(jax.jit, static_argnames=('strides', 'padding', 'impl'))
 TRANSPOSE_IMPLS = ('xla', 'matmul')
 
 
@@ -370,9 +375,7 @@ def _conv2d_tapgrad_bwd(strides, padding, residuals, cotangent):
 _conv2d_tapgrad.defvjp(_conv2d_tapgrad_fwd, _conv2d_tapgrad_bwd)
 
 
-# Compiled as one program per shape: inside a jitted model it is inlined as any other function; run op by op
-# (an eager model.apply) it is one dispatch instead of the hundreds of slices and adds of a Winograd transform.
-@functools.partial(jax.jit, static_argnames=('strides', 'padding', 'impl'))
+@_jit_per_shape
 def conv2d(x: Array, kernel: Array, strides: int = 1, padding: int = 0, impl: str = 'auto') -> Array:
   """2D cross-correlation (PyTorch Conv2d semantics, no bias), channels-last, with selectable implementations.
 
@@ -439,9 +442,7 @@ class Conv2D(nn.Module):
 
 # ------------------------------------------------------------------------------------------------ 3D
 
-# Compiled as one program per shape: inside a jitted model it is inlined as any other function; run op by op
-# (an eager model.apply) it is one dispatch instead of the hundreds of slices and adds of a Winograd transform.
-@functools.partial(jax.jit, static_argnames=('strides', 'padding', 'impl'))
+@_jit_per_shape
 def conv3d(x: Array, kernel: Array, strides: int = 1, padding: int = 0, impl: str = 'auto') -> Array:
   """3D cross-correlation (PyTorch Conv3d semantics, no bias), channels-last.
 
