@@ -41,12 +41,12 @@ import numpy as np
 Array = jnp.ndarray
 
 CONV_IMPLS = ('xla', 'slices', 'stack2d', 'im2col', 'taps', 'winograd', 'winograd4')
+TRANSPOSE_IMPLS = ('xla', 'matmul')
 
 # conv2d and conv3d are compiled as one program per shape and settings: inside a jitted model they are inlined as
 # any other function; run op by op (an eager model.apply) each is one dispatch instead of the hundreds of slices
 # and adds of a Winograd transform.
 _jit_per_shape = functools.partial(jax.jit, static_argnames=('strides', 'padding', 'impl'))
-TRANSPOSE_IMPLS = ('xla', 'matmul')
 
 
 def auto_conv_impl(backend: str | None = None, kernel_size: int = 3, strides: int = 1,
