@@ -109,3 +109,21 @@ def test_compare_runs_tool_prints_the_table_and_writes_json(tmp_path):
   missing = subprocess.run([sys.executable, tool, f'z={tmp_path / "none"}'], capture_output=True, text=True,
                            env=helpers.subprocess_env(1), check=False)
   assert missing.returncode == 2 and 'none/config.json does not exist' in missing.stderr
+
+
+def test_plot_seeds_tool_refuses_a_record_without_its_seed(tmp_path):
+  """tools/plot_seeds.py checks its table before drawing: a record without a seed, or a file that is not a list,
+  is refused with the file and the record named (exit 2), and nothing is written."""
+  tool = os.path.join(config_utils.REPO_ROOT, 'tools', 'plot_seeds.py')
+  table = tmp_path / 'results.json'
+  table.write_text(json.dumps([{'config': 'a', 'schedule': '14 epochs', 'seed': 0, 'mAP_0.25': 0.5},
+                               {'config': 'a', 'schedule': '14 epochs', 'mAP_0.25': 0.6}]))
+  out = tmp_path / 'seeds.png'
+  done = subprocess.run([sys.executable, tool, f'--results={table}', f'--out={out}'], capture_output=True,
+                        text=True, env=helpers.subprocess_env(1), check=False)
+  assert done.returncode == 2 and f'{table}: record 1 has no seed' in done.stderr, done.stderr
+  table.write_text(json.dumps({'config': 'a'}))
+  done = subprocess.run([sys.executable, tool, f'--results={table}', f'--out={out}'], capture_output=True,
+                        text=True, env=helpers.subprocess_env(1), check=False)
+  assert done.returncode == 2 and 'expected a JSON list of records, got dict' in done.stderr, done.stderr
+  assert not out.exists()
