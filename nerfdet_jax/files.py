@@ -28,6 +28,22 @@ def write_json_atomic(path: str, payload: Any, **dump_kwargs) -> None:
   write_text_atomic(path, json.dumps(payload, **dump_kwargs))
 
 
+def save_figure_atomic(figure: Any, path: str, dpi: int = 90) -> None:
+  """Lays out a matplotlib figure and writes it to `path` atomically (its folder created if needed); the format
+  follows the extension of `path`, as `figure.savefig` reads it."""
+  figure.tight_layout()
+  path = os.path.abspath(path)
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  root, extension = os.path.splitext(path)
+  tmp = f'{root}.tmp-{os.getpid()}{extension}'
+  try:
+    figure.savefig(tmp, dpi=dpi)
+    os.replace(tmp, path)
+  finally:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+
+
 def ensure_writable_dir(path: str, what: str, fix: str) -> str:
   """Creates the folder `path` if needed and checks that files can be written into it; an errors.InputError names
   `what` (e.g. '--workdir') and `fix` otherwise. Returns the absolute path."""

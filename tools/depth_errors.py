@@ -30,6 +30,7 @@ from nerfdet_jax import cli
 from nerfdet_jax import errors
 from nerfdet_jax import metrics
 from nerfdet_jax import novel_views
+from nerfdet_jax.files import save_figure_atomic
 
 _EVAL_DIR = flags.DEFINE_string('eval_dir', None, 'an evaluation folder, or a folder above several (a run\'s eval/)',
                                 required=True)
@@ -109,8 +110,7 @@ def draw(pairs, names, path: str) -> None:
       axes[row, column].set_title(title, fontsize=8)
       axes[row, column].axis('off')
       fig.colorbar(image, ax=axes[row, column], fraction=0.035)
-  fig.tight_layout()
-  fig.savefig(path, dpi=64)
+  save_figure_atomic(fig, path, dpi=64)
   plt.close(fig)
 
 

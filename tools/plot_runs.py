@@ -9,12 +9,12 @@ With --scatter=X,Y it draws one point per run instead: the last logged value of 
 Needs matplotlib (`pip install -e '.[plots]'`).
 """
 
-import os
 
 from absl import app
 from absl import flags
 
 from nerfdet_jax import cli
+from nerfdet_jax import files
 from nerfdet_jax.run_stats import read_metrics
 
 _OUT = flags.DEFINE_string('out', None, 'PNG to write.', required=True)
@@ -49,9 +49,7 @@ def _scatter(plt, runs: list[list[str]], x_key: str, y_key: str) -> None:
   axis.set_xlabel(TITLES.get(x_key, x_key), fontsize=9)
   axis.set_ylabel(TITLES.get(y_key, y_key), fontsize=9)
   axis.grid(alpha=0.3)
-  figure.tight_layout()
-  os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
-  figure.savefig(_OUT.value, dpi=90)
+  files.save_figure_atomic(figure, _OUT.value)
   print(f'Wrote {_OUT.value}')
 
 
@@ -100,9 +98,7 @@ def main(argv):
       axis.legend(fontsize=8)
   for axis in list(axes.flat)[len(panels):]:
     axis.axis('off')
-  figure.tight_layout()
-  os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
-  figure.savefig(_OUT.value, dpi=90)
+  files.save_figure_atomic(figure, _OUT.value)
   print(f'Wrote {_OUT.value}')
 
 

@@ -19,6 +19,7 @@ from absl import flags
 
 from nerfdet_jax import cli
 from nerfdet_jax import errors
+from nerfdet_jax import files
 from nerfdet_jax.run_stats import mean_std
 
 _RESULTS = flags.DEFINE_string('results', None, 'JSON list of per-run records.', required=True)
@@ -79,9 +80,7 @@ def main(argv):
     axis.set_title(TITLES.get(key, key), fontsize=10)
     axis.grid(alpha=0.3, axis='y')
     axis.legend(fontsize=8)
-  figure.tight_layout()
-  os.makedirs(os.path.dirname(os.path.abspath(_OUT.value)), exist_ok=True)
-  figure.savefig(_OUT.value, dpi=90)
+  files.save_figure_atomic(figure, _OUT.value)
   print(f'Wrote {_OUT.value}')
 
 
