@@ -9,7 +9,6 @@ With --scatter=X,Y it draws one point per run instead: the last logged value of 
 Needs matplotlib (`pip install -e '.[plots]'`).
 """
 
-
 from absl import app
 from absl import flags
 

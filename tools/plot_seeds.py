@@ -1,4 +1,4 @@
-"""Per-seed results of several configs, each at one or more schedules, from a JSON table: one PNG, a panel per metric.
+"""Per-seed results of several configs at one or more schedules, from a JSON table: one PNG, a panel per metric.
 
   .venv/bin/python tools/plot_seeds.py --results=docs/epochs28_results.json --out=docs/epochs28_seeds.png
       [--metrics=mAP_0.25,mAP_0.50,nvs_depth_rmse]
@@ -67,6 +67,9 @@ def main(argv):
     for s_index, schedule in enumerate(schedules):
       for c_index, config in enumerate(configs):
         values = [r[key] for r in records if r['config'] == config and r['schedule'] == schedule and key in r]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+          raise errors.InputError(f'{_RESULTS.value}: {key} of {config} at {schedule} is not a number in every '
+                                  f'record: {values}.')
         if not values:
           continue
         x = c_index + (s_index - (len(schedules) - 1) / 2) * width
@@ -74,7 +77,8 @@ def main(argv):
         axis.plot([x] * len(values), values, 'o', color=f'C{s_index}', alpha=0.6, markersize=5,
                   label=schedule if schedule not in labelled else None)
         labelled.add(schedule)
-        axis.errorbar([x], [mean], yerr=[0.0 if len(values) < 2 else std], fmt='_', color=f'C{s_index}', markersize=16, capsize=4)
+        axis.errorbar([x], [mean], yerr=[0.0 if len(values) < 2 else std], fmt='_', color=f'C{s_index}',
+                      markersize=16, capsize=4)
     axis.set_xticks(range(len(configs)))
     axis.set_xticklabels(configs, fontsize=9)
     axis.set_title(TITLES.get(key, key), fontsize=10)
