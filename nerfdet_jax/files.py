@@ -5,21 +5,32 @@ and process liveness for the clean-up of interrupted writers."""
 import json
 import os
 import tempfile
-from typing import Any
+from typing import Any, Callable
 
 from nerfdet_jax import errors
 
 
-def write_text_atomic(path: str, text: str) -> None:
-  """Writes `text` to `path` atomically."""
-  tmp = f'{path}.tmp-{os.getpid()}'
+def _replace_atomic(path: str, write: Callable[[str], None]) -> None:
+  """Calls write(tmp) on a temporary name beside `path` that keeps its extension (writers that pick the format
+  by it), then renames tmp over `path`; a failed write removes tmp and leaves `path` as it was."""
+  root, extension = os.path.splitext(path)
+  tmp = f'{root}.tmp-{os.getpid()}{extension}'
   try:
-    with open(tmp, 'w') as f:
-      f.write(text)
+    write(tmp)
     os.replace(tmp, path)
   finally:
     if os.path.exists(tmp):
       os.remove(tmp)
+
+
+def write_text_atomic(path: str, text: str) -> None:
+  """Writes `text` to `path` atomically."""
+
+  def write(tmp):
+    with open(tmp, 'w') as f:
+      f.write(text)
+
+  _replace_atomic(path, write)
 
 
 def write_json_atomic(path: str, payload: Any, **dump_kwargs) -> None:
@@ -34,14 +45,7 @@ def save_figure_atomic(figure: Any, path: str, dpi: int = 90) -> None:
   figure.tight_layout()
   path = os.path.abspath(path)
   os.makedirs(os.path.dirname(path), exist_ok=True)
-  root, extension = os.path.splitext(path)
-  tmp = f'{root}.tmp-{os.getpid()}{extension}'
-  try:
-    figure.savefig(tmp, dpi=dpi)
-    os.replace(tmp, path)
-  finally:
-    if os.path.exists(tmp):
-      os.remove(tmp)
+  _replace_atomic(path, lambda tmp: figure.savefig(tmp, dpi=dpi))
 
 
 def ensure_writable_dir(path: str, what: str, fix: str) -> str:

@@ -54,11 +54,7 @@ def test_write_text_atomic_replaces_whole_and_leaves_nothing_on_failure(tmp_path
   files.write_text_atomic(str(target), 'second')
   assert target.read_text() == 'second'
 
-  class _Unwritable:
-    def __str__(self):
-      raise RuntimeError('cannot be written')
-
   with pytest.raises(TypeError):
-    files.write_text_atomic(str(target), _Unwritable())     # f.write rejects a non-str before any byte
+    files.write_text_atomic(str(target), object())     # f.write rejects a non-str, after the temporary is opened
   assert target.read_text() == 'second'
   assert sorted(os.listdir(tmp_path)) == ['note.json']

@@ -31,8 +31,9 @@ TITLES = {'mAP_0.25': 'validation mAP@0.25', 'mAP_0.50': 'validation mAP@0.50',
           'nvs_depth_rmse': 'novel views: depth RMSE (m)'}
 
 
-def read_results(path: str) -> list[dict]:
-  """The records of `path`, each checked for a config, a schedule and a seed."""
+def read_results(path: str, metrics: list[str]) -> list[dict]:
+  """The records of `path`, each checked for a config, a schedule and a seed, and for a number at each of
+  `metrics` it has."""
   if not os.path.isfile(path):
     raise errors.MissingInputError(f'{path} does not exist: pass the JSON table of results as --results.')
   try:
@@ -48,13 +49,17 @@ def read_results(path: str) -> list[dict]:
     missing = [k for k in ('config', 'schedule', 'seed') if k not in record]
     if missing:
       raise errors.InputError(f'{path}: record {index} has no {", ".join(missing)}.')
+    for key in metrics:
+      if key in record and (isinstance(record[key], bool) or not isinstance(record[key], (int, float))):
+        raise errors.InputError(f'{path}: record {index} ({record["config"]}, {record["schedule"]}, seed '
+                                f'{record["seed"]}) has {key} = {record[key]!r}, not a number.')
   return records
 
 
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f'Unexpected arguments: {argv[1:]}.')
-  records = read_results(_RESULTS.value)
+  records = read_results(_RESULTS.value, _METRICS.value)
   import matplotlib  # pylint: disable=import-outside-toplevel
   matplotlib.use('Agg')
   import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
@@ -67,9 +72,6 @@ def main(argv):
     for s_index, schedule in enumerate(schedules):
       for c_index, config in enumerate(configs):
         values = [r[key] for r in records if r['config'] == config and r['schedule'] == schedule and key in r]
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-          raise errors.InputError(f'{_RESULTS.value}: {key} of {config} at {schedule} is not a number in every '
-                                  f'record: {values}.')
         if not values:
           continue
         x = c_index + (s_index - (len(schedules) - 1) / 2) * width
