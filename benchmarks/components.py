@@ -7,11 +7,13 @@
   .venv/bin/python benchmarks/components.py --component=step --config=configs/synthetic.py --context_channels=16
   .venv/bin/python benchmarks/components.py --component=nerf --config=configs/synthetic.py --color_sharpness=1000
   .venv/bin/python benchmarks/components.py --component=step --config=configs/synthetic.py:depth --view_depth_scale=0.5
+  .venv/bin/python benchmarks/components.py --component=lifting --config=configs/synthetic.py --view_visibility=1
 
 Components (each forward 'fwd' and forward + gradients 'fwd_bwd', as the training step differentiates it):
   backbone   ResNet + FPN P2 on the source views (uint8 -> normalised -> P2); gradients w.r.t. every parameter
   lifting    lifting.lift_views: P2 back-projected into the grid, mean over the views that see each voxel;
-             gradients w.r.t. the P2 maps
+             gradients w.r.t. the P2 maps (with model.view_visibility, the views weighted by their
+             lifting.view_transmittance through a random opacity grid, included in the timing)
   opacity    lifting.voxel_opacity: view statistics at the voxels + G-MLP density -> alpha; gradients w.r.t. the
              G-MLP parameters and the mapped features
   nerf       the NeRF branch: rays drawn from the target views, stratified samples, view statistics from the
@@ -57,9 +59,12 @@ COMPONENTS = ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'decode', '
 
 
 def _load_config(spec: str, dtype: str | None, conv_impl: str | None, views: int | None,
-                 context_channels: int = -1, color_sharpness: float = -1.0, view_depth_scale: float = -1.0):
+                 context_channels: int = -1, color_sharpness: float = -1.0, view_depth_scale: float = -1.0,
+                 view_visibility: int = -1):
   config = config_utils.load_config(spec)
   config.unlock()
+  if view_visibility >= 0:
+    config.model.view_visibility = bool(view_visibility)
   if view_depth_scale >= 0:
     config.nerf.view_depth_scale = view_depth_scale
   if context_channels >= 0:
@@ -151,9 +156,16 @@ def lifting_case(config, rng):
   intrinsics = geometry.scale_intrinsics(jnp.asarray(scene['intrinsics']), 1.0 / s['stride'])
   points = geometry.voxel_points(jnp.asarray(scene['origin']), m.n_voxels, m.voxel_size)
   cotangent = _random(rng, tuple(m.n_voxels) + (m.fpn_channels,))
+  # An opacity grid for the views' transmittance (its values do not change the work done).
+  alpha = jnp.asarray(rng.uniform(0.0, 0.5, tuple(m.n_voxels)), jnp.float32)
 
   def forward(features, world2cam, intrinsics, points):
-    return lifting.lift_views(features, world2cam, intrinsics, points, remat=m.lift_remat)
+    weights = None
+    if m.view_visibility:
+      transmittance = lifting.view_transmittance(alpha, points[0, 0, 0], m.voxel_size, world2cam, points,
+                                                 n_steps=m.visibility_steps, remat=m.lift_remat)
+      weights = m.visibility_floor + (1.0 - m.visibility_floor) * transmittance
+    return lifting.lift_views(features, world2cam, intrinsics, points, view_weights=weights, remat=m.lift_remat)
 
   def forward_backward(features, world2cam, intrinsics, points, cotangent):
     return jax.grad(lambda f: jnp.sum(forward(f, world2cam, intrinsics, points)[0] * cotangent))(features)
@@ -345,15 +357,18 @@ def main():
                       help='override nerf.color_sharpness, the rays\' direction-weighted colour (< 0: the config\'s)')
   parser.add_argument('--view_depth_scale', type=float, default=-1.0,
                       help="override nerf.view_depth_scale, the sources' depth maps (< 0: the config's)")
+  parser.add_argument('--view_visibility', type=int, default=-1, choices=(-1, 0, 1),
+                      help="override model.view_visibility, the views weighted by transmittance (-1: the config's)")
   args = parser.parse_args()
 
   config = _load_config(args.config, args.dtype, args.conv_impl, args.views, args.context_channels,
-                        args.color_sharpness, args.view_depth_scale)
+                        args.color_sharpness, args.view_depth_scale, args.view_visibility)
   base = {'benchmark': 'components', 'component': args.component, 'config': args.config,
           'dtype': config.model.dtype, 'conv3d_impl': config.model.conv3d_impl, **_sizes(config),
           'context_channels': int(config.nerf.context_channels),
           'color_sharpness': float(config.nerf.color_sharpness),
           'view_depth_scale': float(config.nerf.view_depth_scale),
+          'view_visibility': bool(config.model.view_visibility),
           'tag': args.tag, 'machine': common.machine()}
   if args.component == 'step':
     record = dict(base, mode='step', **step_record(config, args.repeats, args.warmup, args.analyse_only))

@@ -82,6 +82,12 @@ def base_config() -> ml_collections.ConfigDict:
   m.opacity_floor = 0.0                 # the gate is f + (1 - f) alpha instead of alpha (original: 0): a floor f
                                         # keeps a share of the features of voxels the opacity calls empty
                                         # (object interiors, which the NeRF branch never sees)
+  m.view_visibility = False             # lift each voxel's features from the views that see it unoccluded: each
+                                        # view weighted by f + (1 - f) T, T its transmittance through the voxel
+                                        # opacity from the camera to the voxel (lifting.view_transmittance;
+                                        # original: False, every view that sees the voxel counts alike)
+  m.visibility_floor = 0.05             # f: the weight of a fully hidden view (1: the plain mean)
+  m.visibility_steps = 32               # opacity samples per camera-to-voxel segment
   m.detector = True                     # False (variant nerf_only): no 3D neck, head or detection loss; the G-MLP
                                         # and the 2D network learn from the rendering loss alone
   # The original's computation where this project computes otherwise and its released weights notice

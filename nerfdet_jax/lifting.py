@@ -42,13 +42,15 @@ def _scan_views(body: Callable, init, xs, remat: bool):
 
 
 def lift_views(features: Array, world2cam: Array, intrinsics: Array, points: Array, *,
-               remat: bool = True) -> tuple[Array, Array]:
+               view_weights: Array | None = None, remat: bool = True) -> tuple[Array, Array]:
   """Mean of the nearest-pixel features over the views that see each point (the original's `backproject`).
 
   Each point is projected into every view; the feature at the nearest pixel (rounding half to even, like
   torch.round) counts if 0 <= u < w, 0 <= v < h and the point is in front of the camera (depth > 0). The result is
   the mean over the views that count, 0 where none does. Gradients flow to `features` (the rounding makes the
-  result piecewise constant in the cameras and points).
+  result piecewise constant in the cameras and points). With `view_weights` w [V, ...] the mean is weighted:
+  sum_v seen_v w_v f_v / sum_v seen_v w_v (0 where that denominator is 0), e.g. each view's transmittance to the
+  point (`view_transmittance`); `count` is still the number of views that see the point.
 
   Args:
     features: [V, h, w, C] feature maps (any float dtype; the sums are float32).
@@ -56,6 +58,7 @@ def lift_views(features: Array, world2cam: Array, intrinsics: Array, points: Arr
     intrinsics: [V, 3, 3] at the feature-map resolution (image K scaled by 1 / stride with
       `geometry.scale_intrinsics`).
     points: [..., 3] world metres, e.g. the [X, Y, Z, 3] voxel points.
+    view_weights: optional [V, ...] (the views, then `points`' leading shape) non-negative weights.
     remat: checkpoint the per-view scan body (backward memory independent of V).
 
   Returns:
@@ -67,10 +70,18 @@ def lift_views(features: Array, world2cam: Array, intrinsics: Array, points: Arr
   lead_shape = points.shape[:-1]
   flat_points = jnp.reshape(points, (-1, 3)).astype(jnp.float32)
   flat_features = jnp.reshape(features, (n_views, height * width, channels))
+  n_points = flat_points.shape[0]
+  if view_weights is None:
+    flat_weights = None
+  elif view_weights.shape != (n_views,) + lead_shape:
+    raise ValueError(f'view_weights must be [V, ...] = {(n_views,) + lead_shape} (the views, then the points), '
+                     f'got shape {view_weights.shape}.')
+  else:
+    flat_weights = jnp.reshape(view_weights, (n_views, n_points)).astype(jnp.float32)
 
   def body(carry, view):
-    feature_sum, count = carry
-    view_features, view_world2cam, view_intrinsics = view
+    feature_sum, count, weight_sum = carry
+    view_features, view_world2cam, view_intrinsics, view_weight = view
     uv, depth = geometry.project_points(flat_points, view_world2cam, view_intrinsics)
     pixel = jnp.round(uv)
     u, v = pixel[:, 0], pixel[:, 1]
@@ -79,15 +90,90 @@ def lift_views(features: Array, world2cam: Array, intrinsics: Array, points: Arr
     column = jnp.clip(u, 0, width - 1).astype(jnp.int32)
     row = jnp.clip(v, 0, height - 1).astype(jnp.int32)
     gathered = jnp.take(view_features, row * width + column, axis=0, mode='clip').astype(jnp.float32)
-    feature_sum = feature_sum + jnp.where(seen[:, None], gathered, 0.0)
-    return (feature_sum, count + seen.astype(jnp.float32)), None
+    if view_weight is None:
+      feature_sum = feature_sum + jnp.where(seen[:, None], gathered, 0.0)
+    else:
+      weight = jnp.where(seen, view_weight, 0.0)
+      feature_sum = feature_sum + weight[:, None] * gathered
+      weight_sum = weight_sum + weight
+    return (feature_sum, count + seen.astype(jnp.float32), weight_sum), None
 
-  n_points = flat_points.shape[0]
-  init = (jnp.zeros((n_points, channels), jnp.float32), jnp.zeros((n_points,), jnp.float32))
-  feature_sum, count = _scan_views(body, init, (flat_features, world2cam, intrinsics), remat)
-  mean = jnp.where(count[:, None] > 0, feature_sum / jnp.maximum(count, 1.0)[:, None], 0.0)
+  init = (jnp.zeros((n_points, channels), jnp.float32), jnp.zeros((n_points,), jnp.float32),
+          jnp.zeros((n_points,), jnp.float32))
+  feature_sum, count, weight_sum = _scan_views(body, init, (flat_features, world2cam, intrinsics, flat_weights),
+                                               remat)
+  total = count if flat_weights is None else weight_sum
+  mean = jnp.where(total[:, None] > 0, feature_sum / jnp.where(total > 0, total, 1.0)[:, None], 0.0)
   return (jnp.reshape(mean.astype(features.dtype), lead_shape + (channels,)),
           jnp.reshape(count, lead_shape))
+
+
+def view_transmittance(alpha: Array, lower: Array, spacing: Sequence[float], world2cam: Array, points: Array, *,
+                       n_steps: int = 32, skip: float | None = None, remat: bool = True) -> Array:
+  """Transmittance of the opacity lattice from each camera to each point: how much of a view reaches the point.
+
+  `alpha` is the opacity of one lattice cell of matter at each lattice point (the voxel opacity, whose alpha is
+  1 - exp(-sigma s) over the mean edge s), so a segment of length l through a region of opacity a lets
+  (1 - a)^(l / s) through. The segment from view v's camera centre to the point, shortened by `skip` at the
+  point's end (so that the point's own surface does not hide it) and clipped to the lattice's box (outside it the
+  space is empty), is sampled at `n_steps` midpoints, where the optical depth per cell tau = -log(1 - alpha) =
+  sigma s is read trilinearly: T_v = exp(-sum_j tau_j * (l / n_steps) / s), with l the length of the clipped
+  segment and s the mean of `spacing`. (Interpolating the density, not alpha, as volume rendering does: one opaque lattice
+  plane read as alpha would let through e^-2 of the light whatever its opacity.) Alpha is clipped at 1 - 1e-6.
+  Gradients flow to `alpha` (and the points / cameras).
+
+  Args:
+    alpha: [X, Y, Z] opacity in [0, 1] at the lattice points lower + (i, j, k) * spacing.
+    lower: [3] world metres of lattice point (0, 0, 0).
+    spacing: (sx, sy, sz) metres between lattice points.
+    world2cam: [V, 4, 4] world -> camera.
+    points: [..., 3] world metres.
+    n_steps: samples per segment.
+    skip: metres left out at the point's end; None: the mean spacing (one cell).
+    remat: checkpoint the per-view scan body.
+
+  Returns:
+    [V, ...] float32 in (0, 1]: 1 where nothing opaque lies between the camera and the point.
+  """
+  if alpha.ndim != 3:
+    raise ValueError(f'alpha must be an [X, Y, Z] lattice, got shape {alpha.shape}.')
+  if world2cam.ndim != 3 or world2cam.shape[1:] != (4, 4):
+    raise ValueError(f'world2cam must be [V, 4, 4], got shape {world2cam.shape}.')
+  if n_steps < 1:
+    raise ValueError(f'n_steps={n_steps}: use at least one sample per segment.')
+  cell = float(sum(spacing) / len(spacing))
+  skip = cell if skip is None else float(skip)
+  lead_shape = points.shape[:-1]
+  flat_points = jnp.reshape(points, (-1, 3)).astype(jnp.float32)
+  size = jnp.asarray(spacing, jnp.float32)
+  lower = jnp.asarray(lower, jnp.float32)
+  depth_per_cell = -jnp.log1p(-jnp.clip(alpha.astype(jnp.float32), 0.0, 1.0 - 1e-6))
+  fractions = (jnp.arange(n_steps, dtype=jnp.float32) + 0.5) / n_steps
+  upper = lower + (jnp.asarray(alpha.shape, jnp.float32) - 1.0) * size
+
+  def body(carry, view_world2cam):
+    rotation, translation = view_world2cam[:3, :3], view_world2cam[:3, 3]
+    centre = -rotation.T @ translation
+    offset = flat_points - centre
+    distance = jnp.sqrt(jnp.sum(offset * offset, axis=-1))
+    # The segment centre + t * offset, t in [0, reach]: up to `skip` before the point, then clipped to the box.
+    reach = jnp.maximum(distance - skip, 0.0) / jnp.maximum(distance, 1e-9)
+    safe = jnp.where(jnp.abs(offset) > 1e-9, offset, 1e-9)
+    t_lo, t_hi = (lower - centre) / safe, (upper - centre) / safe
+    enter = jnp.clip(jnp.max(jnp.minimum(t_lo, t_hi), axis=-1), 0.0, reach)
+    leave = jnp.clip(jnp.min(jnp.maximum(t_lo, t_hi), axis=-1), enter, reach)
+    t = enter[:, None] + (leave - enter)[:, None] * fractions[None, :]
+    # The samples in lattice index units: (centre - lower) / spacing + t * offset / spacing.
+    coords = ((centre - lower) / size) + (offset / size)[:, None, :] * t[..., None]
+    tau = _trilinear_scalar_zeros(depth_per_cell, jnp.reshape(coords, (-1, 3)))
+    length = (leave - enter) * distance
+    optical_depth = jnp.sum(jnp.reshape(tau, (-1, n_steps)), axis=-1) * (length / (n_steps * cell))
+    return carry, jnp.exp(-optical_depth)
+
+  if remat:
+    body = jax.checkpoint(body, prevent_cse=False)
+  _, transmittance = jax.lax.scan(body, (), world2cam.astype(jnp.float32))
+  return jnp.reshape(transmittance, (world2cam.shape[0],) + lead_shape)
 
 
 def bilinear_sample(image: Array, uv: Array) -> Array:
@@ -620,6 +706,30 @@ def trilinear_sample_zeros(grid: Array, coords: Array) -> Array:
     values = jnp.take(flat, linear, axis=0, mode='clip').astype(jnp.float32)
     out = out + jnp.where(inside, weight, 0.0)[:, None] * values
   return out
+
+
+def _trilinear_scalar_zeros(grid: Array, coords: Array) -> Array:
+  """`trilinear_sample_zeros` of a one-channel lattice [X, Y, Z] at [N, 3] index coordinates -> [N], the zero
+  padding as one lattice plane of zeros around the grid and the coordinates clamped into it: one base index and
+  eight fixed offsets instead of eight clipped, masked corners (4-5x faster on CPU at millions of samples)."""
+  padded = jnp.pad(grid.astype(jnp.float32), 1)
+  sizes = padded.shape
+  flat = jnp.reshape(padded, (-1,))
+  top = jnp.asarray(sizes, jnp.float32) - 1.0
+  shifted = jnp.clip(coords.astype(jnp.float32) + 1.0, 0.0, top)
+  lower = jnp.minimum(jnp.floor(shifted), top - 1.0)
+  fx, fy, fz = [(shifted - lower)[:, axis] for axis in range(3)]
+  index = lower.astype(jnp.int32)
+  base = (index[:, 0] * sizes[1] + index[:, 1]) * sizes[2] + index[:, 2]
+  step_y, step_x = sizes[2], sizes[1] * sizes[2]
+
+  def along_z(offset):
+    return (jnp.take(flat, base + offset, mode='clip') * (1.0 - fz)
+            + jnp.take(flat, base + offset + 1, mode='clip') * fz)
+
+  near_x = along_z(0) * (1.0 - fy) + along_z(step_y) * fy
+  far_x = along_z(step_x) * (1.0 - fy) + along_z(step_x + step_y) * fy
+  return near_x * (1.0 - fx) + far_x * fx
 
 
 def original_ray_statistics(points: Array, colors: Array, mapped: Array, world2cam: Array, intrinsics: Array,

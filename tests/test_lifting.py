@@ -167,6 +167,137 @@ def test_lift_rejects_mismatched_views():
     lifting.lift_views(features, world2cam[:2], intrinsics, points)
 
 
+def _lift_weighted_naive(features, world2cam, intrinsics, points, weights):
+  """Per-view numpy loop of the weighted nearest-pixel mean: sum seen w f / sum seen w."""
+  n_views, height, width, channels = features.shape
+  total = np.zeros((len(points), channels))
+  weight_sum = np.zeros(len(points))
+  for view in range(n_views):
+    uv, depth = _project_np(points, world2cam[view], intrinsics[view])
+    for index in range(len(points)):
+      u, v = np.round(uv[index])
+      if 0 <= u < width and 0 <= v < height and depth[index] > 0:
+        total[index] += weights[view, index] * features[view, int(v), int(u)]
+        weight_sum[index] += weights[view, index]
+  return np.where(weight_sum[:, None] > 0, total / np.where(weight_sum > 0, weight_sum, 1)[:, None], 0.0)
+
+
+def test_lift_view_weights_weighted_mean_and_gradient():
+  features, world2cam, intrinsics, points = _scene(5, 12, 16, 3, 48, seed=4)
+  rng = np.random.default_rng(5)
+  weights = rng.uniform(0.05, 1.0, (5, 48)).astype(np.float32)
+  weights[:, 10] = 0.0                          # a seen point whose every view has weight 0: mean 0
+  mean, count = lifting.lift_views(features, world2cam, intrinsics, points, view_weights=weights)
+  plain_mean, plain_count = lifting.lift_views(features, world2cam, intrinsics, points)
+  np.testing.assert_array_equal(count, plain_count)
+  assert plain_count[10] > 0 and np.all(np.asarray(mean)[10] == 0)
+  np.testing.assert_allclose(mean, _lift_weighted_naive(features, world2cam, intrinsics, points, weights),
+                             rtol=1e-5, atol=1e-6)
+  # Equal weights give the plain mean, whatever their value; unequal ones do not.
+  equal = lifting.lift_views(features, world2cam, intrinsics, points, view_weights=np.full((5, 48), 0.3))[0]
+  np.testing.assert_allclose(equal, plain_mean, rtol=1e-5, atol=1e-6)
+  assert np.abs(np.asarray(mean) - plain_mean)[count >= 2].max() > 1e-2
+  # Shaped like the points, behind the views.
+  grid_mean, _ = lifting.lift_views(features, world2cam, intrinsics, points.reshape(6, 8, 3),
+                                    view_weights=weights.reshape(5, 6, 8))
+  np.testing.assert_allclose(np.asarray(grid_mean).reshape(48, 3), mean, rtol=1e-6)
+  with pytest.raises(ValueError, match='view_weights must be'):
+    lifting.lift_views(features, world2cam, intrinsics, points, view_weights=weights[:4])
+  # Gradient in the features: d / d f[view, pixel] = sum over points hitting it of g w / sum w.
+  upstream = rng.normal(size=mean.shape).astype(np.float32)
+  loss = lambda f: jnp.sum(lifting.lift_views(f, world2cam, intrinsics, points, view_weights=weights)[0]
+                           * upstream)
+  grad = np.asarray(jax.grad(loss)(jnp.asarray(features)))
+  want = np.zeros_like(features, dtype=np.float64)
+  hit = [[None] * len(points) for _ in range(5)]
+  for view in range(5):
+    uv, depth = _project_np(points, world2cam[view], intrinsics[view])
+    for index in range(len(points)):
+      u, v = np.round(uv[index])
+      if 0 <= u < 16 and 0 <= v < 12 and depth[index] > 0:
+        hit[view][index] = (int(v), int(u))
+  for index in range(len(points)):
+    total = sum(weights[view, index] for view in range(5) if hit[view][index] is not None)
+    for view in range(5):
+      if hit[view][index] is not None and total > 0:
+        want[(view,) + hit[view][index]] += upstream[index] * weights[view, index] / total
+  np.testing.assert_allclose(grad, want, rtol=1e-4, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------- view_transmittance
+
+_LATTICE_LOWER = np.array([-2.0, -2.0, -2.0], np.float32)
+
+
+def _camera_centres(world2cam):
+  return np.stack([-w[:3, :3].T.astype(np.float64) @ w[:3, 3] for w in world2cam])
+
+
+def test_transmittance_of_a_uniform_medium_closed_form():
+  # Everywhere the same opacity a per cell: T = (1 - a)^((|p - c| - skip) / s), s the mean spacing.
+  spacing = (0.2, 0.25, 0.15)
+  alpha = np.full((21, 17, 28), 0.3, np.float32)          # spans [-2, 2] x [-2, 2] x [-2, 2.05]
+  world2cam = np.stack([_look_at([0.3, -0.2, 0.1], [1.0, 1.0, 0.0]),
+                        _look_at([-0.5, 0.4, -0.3], [0.0, 0.0, 0.0])]).astype(np.float32)
+  points = np.random.default_rng(0).uniform(-1.5, 1.5, (4, 10, 3)).astype(np.float32)
+  cell = sum(spacing) / 3
+  distance = np.linalg.norm(points[None] - _camera_centres(world2cam)[:, None, None], axis=-1)
+  for skip, steps in ((None, 32), (0.0, 5), (0.5, 1)):
+    transmittance = lifting.view_transmittance(alpha, _LATTICE_LOWER, spacing, world2cam, points, n_steps=steps,
+                                               skip=skip)
+    assert transmittance.shape == (2, 4, 10)
+    length = np.maximum(distance - (cell if skip is None else skip), 0.0)
+    np.testing.assert_allclose(transmittance, 0.7 ** (length / cell), rtol=2e-5, atol=1e-7)
+  # A camera outside the lattice: only the part of the segment inside the box [-2, 2] x [-2, 2] x [-2, 2.05]
+  # attenuates. From (-5, 0.5, 0.3) to points on the line y = 0.5, z = 0.3: the segment enters at x = -2.
+  outside = _look_at([-5.0, 0.5, 0.3], [0.0, 0.5, 0.3])[None].astype(np.float32)
+  line = np.array([[-2.5, 0.5, 0.3], [-1.0, 0.5, 0.3], [1.7, 0.5, 0.3]], np.float32)
+  transmittance = lifting.view_transmittance(alpha, _LATTICE_LOWER, spacing, outside, line, n_steps=3)
+  inside = np.maximum(line[:, 0] - cell + 2.0, 0.0)
+  np.testing.assert_allclose(transmittance[0], 0.7 ** (inside / cell), rtol=2e-5)
+  assert float(transmittance[0, 0]) == 1.0
+
+
+def test_transmittance_through_a_wall_hides_what_is_behind_it():
+  # An opaque wall on the lattice plane x = 0 (alpha 0.999 there, 0 elsewhere; read trilinearly it spans one cell
+  # on each side). A camera at x = -1.5 sees the points in front of the wall and the wall itself (the last cell
+  # before the point is skipped) and not the points behind it; a camera behind the wall sees the reverse.
+  spacing = (0.2, 0.2, 0.2)
+  alpha = np.zeros((21, 21, 21), np.float32)
+  alpha[10] = 0.999
+  world2cam = np.stack([_look_at([-1.5, 0.3, 0.2], [1.0, 0.0, 0.0]),
+                        _look_at([1.6, -0.2, -0.1], [-1.0, 0.0, 0.0])]).astype(np.float32)
+  points = np.array([[-0.6, -0.4, 0.1], [-0.25, 0.5, -0.3], [0.0, 0.2, 0.0], [0.6, -0.4, 0.1], [1.2, 0.0, 0.5]],
+                    np.float32)
+  transmittance = np.asarray(lifting.view_transmittance(alpha, _LATTICE_LOWER, spacing, world2cam, points))
+  np.testing.assert_array_equal(transmittance[0, :3], 1.0)       # in front of the wall and on it
+  assert transmittance[0, 3:].max() < 1e-2                       # behind it: about 1 - 0.999 = e^-6.9
+  np.testing.assert_array_equal(transmittance[1, 3:], 1.0)
+  assert transmittance[1, :2].max() < 1e-2
+  # Outside the lattice the space is empty: a camera far outside, a point on the far side of the wall.
+  far = _look_at([-30.0, 0.0, 0.0], [0.0, 0.0, 0.0])[None].astype(np.float32)
+  outside = lifting.view_transmittance(alpha, _LATTICE_LOWER, spacing, far, np.array([[-1.0, 0.0, 0.0],
+                                                                                       [1.0, 0.0, 0.0]]))
+  assert float(outside[0, 0]) == 1.0 and float(outside[0, 1]) < 1e-2
+
+
+def test_transmittance_gradient_in_the_opacity():
+  rng = np.random.default_rng(6)
+  spacing = (0.5, 0.5, 0.5)
+  alpha = rng.uniform(0.05, 0.6, (6, 6, 6)).astype(np.float32)
+  lower = np.array([-1.25, -1.25, -1.25], np.float32)
+  world2cam = np.stack([_look_at([-0.9, -0.8, -0.7], [1.0, 1.0, 1.0]),
+                        _look_at([0.9, -0.6, 0.8], [0.0, 0.0, 0.0])]).astype(np.float32)
+  points = rng.uniform(-0.9, 1.0, (7, 3)).astype(np.float32)
+  upstream = rng.normal(size=(2, 7)).astype(np.float32)
+  loss = lambda a: jnp.sum(lifting.view_transmittance(a, lower, spacing, world2cam, points, n_steps=9) * upstream)
+  check_grads(loss, (jnp.asarray(alpha, jnp.float64) if jax.config.jax_enable_x64 else alpha,), order=1,
+              modes=['rev'], eps=1e-3, atol=2e-3, rtol=2e-3)
+  assert np.abs(np.asarray(jax.grad(loss)(alpha))).sum() > 0
+  with pytest.raises(ValueError, match='n_steps=0'):
+    lifting.view_transmittance(alpha, lower, spacing, world2cam, points, n_steps=0)
+
+
 # ---------------------------------------------------------------------------------------------- view_statistics
 
 
@@ -464,6 +595,27 @@ def test_voxel_opacity_with_the_variance_contrast():
   assert widths == [2 * (3 + 2) + 1]
   with pytest.raises(ValueError, match='voxel grid'):
     lifting.voxel_opacity(seen_before, points, images, features, world2cam, intrinsics, stride, contrast_radius=1)
+
+
+def test_scalar_trilinear_equals_the_general_sampler_and_its_gradient():
+  """The one-channel sampler of the views' transmittance (a zero-padded lattice, clamped coordinates) against
+  `trilinear_sample_zeros` (tested by hand above): inside, over the last cell, beyond on every side, at the
+  lattice points and on the lattice's far planes; the gradients on the lattice likewise."""
+  rng = np.random.default_rng(8)
+  grid = rng.uniform(0.0, 2.0, (5, 4, 3)).astype(np.float32)
+  coords = np.concatenate([rng.uniform(-2.5, 7.0, (300, 3)) * [1.0, 0.8, 0.6],
+                           np.array([[0, 0, 0], [4, 3, 2], [4, 0, 1], [2, 3, 2], [4.5, 1, 1], [-0.5, -0.5, 2]])]
+                          ).astype(np.float32)
+  want = lifting.trilinear_sample_zeros(jnp.asarray(grid)[..., None], jnp.asarray(coords))[:, 0]
+  got = lifting._trilinear_scalar_zeros(jnp.asarray(grid), jnp.asarray(coords))  # pylint: disable=protected-access
+  np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+  assert np.count_nonzero(np.asarray(want) == 0) > 10 and np.count_nonzero(np.asarray(want)) > 100
+  upstream = rng.normal(size=len(coords)).astype(np.float32)
+  grad_want = jax.grad(lambda g: jnp.sum(lifting.trilinear_sample_zeros(g[..., None], coords)[:, 0] * upstream))(
+      jnp.asarray(grid))
+  grad_got = jax.grad(lambda g: jnp.sum(
+      lifting._trilinear_scalar_zeros(g, coords) * upstream))(jnp.asarray(grid))  # pylint: disable=protected-access
+  np.testing.assert_allclose(grad_got, grad_want, rtol=1e-5, atol=1e-5)
 
 
 def test_trilinear_sample_zeros_by_hand():

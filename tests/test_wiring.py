@@ -737,3 +737,54 @@ def test_a_nerf_branch_cut_off_from_the_detector_leaves_it_bit_identical(root):
   for module in ('backbone', 'fpn', 'neck', 'head'):
     for a, b in zip(jax.tree.leaves(params['baseline'][module]), jax.tree.leaves(params['cut_off'][module])):
       np.testing.assert_array_equal(a, b, err_msg=module)
+
+
+def test_view_visibility_lifts_each_view_by_its_transmittance(root):
+  """`model.view_visibility`: the neck reads the gate times the lifted P2 whose views are weighted by
+  f + (1 - f) T, T = `lifting.view_transmittance` of the model's own voxel opacity from each camera, recomputed
+  here from the model's P2 and alpha; f = 1 gives back the plain mean."""
+  config = _tiny(root, **{'model.view_visibility': True, 'model.visibility_floor': 0.05})
+  m = config.model
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model)
+  batch = _batch(config, train=False)
+
+  def apply(v, b):
+    outputs, volume = helpers.apply_with_neck_input(
+        model, v, b, train=False, render=False, capture_intermediates=lambda mdl, _: mdl.name == 'fpn')
+    outputs, state = outputs
+    return outputs, volume, state['intermediates']['fpn']['__call__'][0]
+
+  outputs, volume, p2 = jax.jit(apply)(variables, batch)
+  num_views = batch['images'].shape[1]
+  p2 = np.asarray(p2, np.float32).reshape((num_views,) + p2.shape[1:])       # one scene
+  alpha = np.asarray(outputs['alpha'][0])
+  points = geometry.voxel_points(batch['origin'][0], m.n_voxels, m.voxel_size)
+  world2cam = batch['world2cam'][0]
+  transmittance = lifting.view_transmittance(alpha, points[0, 0, 0], m.voxel_size, world2cam, points,
+                                             n_steps=m.visibility_steps)
+  transmittance = np.asarray(transmittance)
+  observed = np.asarray(outputs['count'][0]) > 0
+  # The tiny model's opacity at initialisation hides some views of some voxels, and not all of them.
+  assert transmittance.min() < 0.5 and transmittance.max() == 1.0
+  intrinsics = geometry.scale_intrinsics(batch['intrinsics'][0], 1.0 / m.feature_stride)
+  lifted, count = lifting.lift_views(p2, world2cam, intrinsics, points,
+                                     view_weights=0.05 + 0.95 * transmittance)
+  gate = m.opacity_floor + (1.0 - m.opacity_floor) * alpha
+  want = np.where(observed[..., None], np.asarray(lifted) * gate[..., None], 0.0)
+  np.testing.assert_array_equal(np.asarray(outputs['count'][0]), np.asarray(count))
+  np.testing.assert_allclose(np.asarray(volume[0]), want, rtol=1e-4, atol=1e-5)
+  plain, _ = lifting.lift_views(p2, world2cam, intrinsics, points)
+  assert np.abs(np.asarray(plain) - np.asarray(lifted))[observed].max() > 1e-3
+
+  # Floor 1: every view counts alike, as without the switch (the same parameters: it adds none).
+  off = _tiny(root)
+  _, off_volume = _with_neck_input(train_lib.create_model(off))(variables, batch)
+  one = _tiny(root, **{'model.view_visibility': True, 'model.visibility_floor': 1.0})
+  _, one_volume = _with_neck_input(train_lib.create_model(one))(variables, batch)
+  np.testing.assert_allclose(np.asarray(one_volume), np.asarray(off_volume), rtol=1e-5, atol=1e-6)
+  for overrides, message in (({'model.use_opacity': False}, 'use_opacity=True'),
+                             ({'model.visibility_floor': 1.5}, 'visibility_floor=1.5')):
+    bad = _tiny(root, **{'model.view_visibility': True, **overrides})
+    with pytest.raises(errors.ConfigError, match=message):
+      train_lib.init_variables(bad, train_lib.create_model(bad), abstract=True)

@@ -181,9 +181,16 @@ class NeRFDet(nn.Module):
     lift = lambda f, w, k, p: lifting.lift_views(f, w, k, p, remat=m.lift_remat)
     # The original lifts from P2 sliced to the unpadded image (59 of the 60 rows of a 239-row frame).
     lifted_p2 = p2[:, :, :hw[0] // stride, :hw[1] // stride] if original.unpadded_lifting else p2
-    volume, count = jax.vmap(lift)(lifted_p2, world2cam, feat_intrinsics, points)
+    if m.view_visibility and not m.use_opacity:
+      raise errors.ConfigError('config.model.view_visibility weights the views by the voxel opacity: set '
+                               'config.model.use_opacity=True, or view_visibility=False.')
+    if not 0.0 <= m.visibility_floor <= 1.0:
+      raise errors.ConfigError(f'config.model.visibility_floor={m.visibility_floor}: use a value in [0, 1] '
+                               '(1: every view that sees a voxel counts alike).')
+    if not m.view_visibility:
+      volume, count = jax.vmap(lift)(lifted_p2, world2cam, feat_intrinsics, points)
 
-    outputs: dict[str, Any] = {'count': count}
+    outputs: dict[str, Any] = {}
     field_fn = density_fn = None
     # Per-scene (context volume, its lattice's lower corner) with config.nerf.context_channels > 0, else ():
     # vmapped beside each scene's views; `in_context` (below) appends the context to the G-MLP's statistics.
@@ -265,6 +272,15 @@ class NeRFDet(nn.Module):
       outputs['alpha'] = alpha
       # The detection loss's gradient reaches the G-MLP through alpha scaled (0: not at all).
       alpha = scaled_gradient(alpha, n.opacity_grad_scale)
+      if m.view_visibility:
+        # Each view's share of a voxel's features: f + (1 - f) T, T the view's transmittance to the voxel.
+        def visible_lift(f, w, k, p, a):
+          lower = p[0, 0, 0]
+          t = lifting.view_transmittance(a, lower, m.voxel_size, w, p, n_steps=m.visibility_steps,
+                                         remat=m.lift_remat)
+          weights = m.visibility_floor + (1.0 - m.visibility_floor) * t
+          return lifting.lift_views(f, w, k, p, view_weights=weights, remat=m.lift_remat)
+        volume, count = jax.vmap(visible_lift)(lifted_p2, world2cam, feat_intrinsics, points, alpha)
       # volume * alpha[..., None], written as an einsum so that alpha's gradient is a batched dot: XLA:CPU ran
       # the multiply + channel reduction that the broadcast's transpose gives ~25x slower.
       if not 0.0 <= m.opacity_floor <= 1.0:
@@ -281,6 +297,7 @@ class NeRFDet(nn.Module):
             f"config.model.opacity_mode={m.opacity_mode!r}: use 'gate' (the original) or 'concat'.")
     else:
       outputs['alpha'] = jnp.ones_like(count)
+    outputs['count'] = count
     volume = jnp.where(count[..., None] > 0, volume, 0.0)
 
     # ---- 3D neck + head (absent in a NeRF-only model).
