@@ -41,6 +41,26 @@ def _scan_views(body: Callable, init, xs, remat: bool):
   return carry
 
 
+def _nearest_pixel(points: Array, world2cam: Array, intrinsics: Array, height: int,
+                   width: int) -> tuple[Array, Array]:
+  """`lift_views`' rule for one view: (seen [N] bool, the nearest pixel's flat index [N] int32)."""
+  uv, depth = geometry.project_points(points, world2cam, intrinsics)
+  pixel = jnp.round(uv)
+  u, v = pixel[:, 0], pixel[:, 1]
+  seen = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (depth > 0)
+  # Clip before the integer cast: points near the camera plane project to huge coordinates.
+  column = jnp.clip(u, 0, width - 1).astype(jnp.int32)
+  row = jnp.clip(v, 0, height - 1).astype(jnp.int32)
+  return seen, row * width + column
+
+
+def lifted_views(world2cam: Array, intrinsics: Array, points: Array, hw: Sequence[int]) -> Array:
+  """Which views `lift_views` reads at each point, for maps of size hw = (h, w): [V, ...] bool."""
+  flat = jnp.reshape(points, (-1, 3)).astype(jnp.float32)
+  seen = jax.vmap(lambda w, k: _nearest_pixel(flat, w, k, int(hw[0]), int(hw[1]))[0])(world2cam, intrinsics)
+  return jnp.reshape(seen, (world2cam.shape[0],) + points.shape[:-1])
+
+
 def lift_views(features: Array, world2cam: Array, intrinsics: Array, points: Array, *,
                view_weights: Array | None = None, remat: bool = True) -> tuple[Array, Array]:
   """Mean of the nearest-pixel features over the views that see each point (the original's `backproject`).
@@ -82,14 +102,8 @@ def lift_views(features: Array, world2cam: Array, intrinsics: Array, points: Arr
   def body(carry, view):
     feature_sum, count, weight_sum = carry
     view_features, view_world2cam, view_intrinsics, view_weight = view
-    uv, depth = geometry.project_points(flat_points, view_world2cam, view_intrinsics)
-    pixel = jnp.round(uv)
-    u, v = pixel[:, 0], pixel[:, 1]
-    seen = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (depth > 0)
-    # Clip before the integer cast: points near the camera plane project to huge coordinates.
-    column = jnp.clip(u, 0, width - 1).astype(jnp.int32)
-    row = jnp.clip(v, 0, height - 1).astype(jnp.int32)
-    gathered = jnp.take(view_features, row * width + column, axis=0, mode='clip').astype(jnp.float32)
+    seen, pixel_index = _nearest_pixel(flat_points, view_world2cam, view_intrinsics, height, width)
+    gathered = jnp.take(view_features, pixel_index, axis=0, mode='clip').astype(jnp.float32)
     if view_weight is None:
       feature_sum = feature_sum + jnp.where(seen[:, None], gathered, 0.0)
     else:
@@ -118,8 +132,9 @@ def view_transmittance(alpha: Array, lower: Array, spacing: Sequence[float], wor
   point's end (so that the point's own surface does not hide it) and clipped to the lattice's box (outside it the
   space is empty), is sampled at `n_steps` midpoints, where the optical depth per cell tau = -log(1 - alpha) =
   sigma s is read trilinearly: T_v = exp(-sum_j tau_j * (l / n_steps) / s), with l the length of the clipped
-  segment and s the mean of `spacing`. (Interpolating the density, not alpha, as volume rendering does: one opaque lattice
-  plane read as alpha would let through e^-2 of the light whatever its opacity.) Alpha is clipped at 1 - 1e-6.
+  segment and s the mean of `spacing`. (Interpolating the density, not alpha, as volume rendering does: one
+  opaque lattice plane read as alpha would let through e^-2 of the light whatever its opacity.) Alpha is clipped
+  at 1 - 1e-6.
   Gradients flow to `alpha` (and the points / cameras).
 
   Args:

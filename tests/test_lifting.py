@@ -118,6 +118,9 @@ def test_lift_hand_placed_cameras_and_round_half_even():
               (pixel_id(0, 0) + pixel_id(0, 0) + 100) / 2, 0.0]
   np.testing.assert_allclose(mean[:, 0], expected)
   np.testing.assert_allclose(mean[:, 1], [1, 1, 0, 1, 0])
+  # The same rule, view by view: camera 1 sees point 1 (u = 2.5 -> 2) and not point 2 (u = 5.5 -> 6 = w).
+  seen = np.asarray(lifting.lifted_views(world2cam, intrinsics, points, (height, width)))
+  np.testing.assert_array_equal(seen, [[True, True, False, True, False]] * 2)
 
 
 @pytest.mark.parametrize('remat', [True, False])
@@ -190,6 +193,8 @@ def test_lift_view_weights_weighted_mean_and_gradient():
   mean, count = lifting.lift_views(features, world2cam, intrinsics, points, view_weights=weights)
   plain_mean, plain_count = lifting.lift_views(features, world2cam, intrinsics, points)
   np.testing.assert_array_equal(count, plain_count)
+  np.testing.assert_array_equal(np.asarray(lifting.lifted_views(world2cam, intrinsics, points, (12, 16))).sum(0),
+                                count)
   assert plain_count[10] > 0 and np.all(np.asarray(mean)[10] == 0)
   np.testing.assert_allclose(mean, _lift_weighted_naive(features, world2cam, intrinsics, points, weights),
                              rtol=1e-5, atol=1e-6)

@@ -10,7 +10,11 @@ view with deterministic samples) on the first --scenes scenes of --split and pri
   - on the synthetic rooms, from the generator's geometry: the share of alpha > 0.5 at observed voxels within one
     voxel edge of a surface ('surface') and at those in free space farther than 0.5 m from any surface ('free'):
     a density that follows the scene has the first high and the second low;
-  - quantiles of the rendered and the true depth of the valid rays, and their mean absolute difference.
+  - quantiles of the rendered and the true depth of the valid rays, and their mean absolute difference;
+  - the views' transmittance through that opacity (`lifting.view_transmittance`, what `model.view_visibility`
+    weights the lifting by, computed whether or not the checkpoint uses it): over the (voxel, view) pairs the
+    lifting reads at observed voxels, the share with T < 0.5 ('hidden'), overall and at the surface / free voxels,
+    and the mean over observed voxels of sum_v T_v / count (the share of a voxel's views that reach it).
 """
 
 import json
@@ -24,6 +28,7 @@ import numpy as np
 from nerfdet_jax import checkpoint
 from nerfdet_jax import cli
 from nerfdet_jax import geometry
+from nerfdet_jax import lifting
 from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
 from nerfdet_jax.data import pipeline
@@ -50,6 +55,21 @@ def surface_shares(room: synthetic.Room, points: np.ndarray, alpha: np.ndarray, 
   near = observed & (distance <= voxel_edge)
   far = observed & free & (distance > FREE_DISTANCE)
   return alpha[near] > 0.5, alpha[far] > 0.5
+
+
+def hidden_shares(transmittance: np.ndarray, seen: np.ndarray, near: np.ndarray | None,
+                  free: np.ndarray | None) -> dict[str, np.ndarray]:
+  """Per (voxel, view) pair the lifting reads: is the view hidden (T < 0.5)? transmittance, seen: [V, P] (seen:
+  the view reads the voxel); near / free: [P] voxel masks or None. Returns the hidden indicators of all pairs and
+  of the near / free voxels' pairs, and per voxel seen by a view sum_v T_v / count."""
+  hidden = transmittance < 0.5
+  out = {'all': hidden[seen]}
+  if near is not None:
+    out['near'] = hidden[seen & near[None]]
+    out['free'] = hidden[seen & free[None]]
+  count = seen.sum(0)
+  out['reach'] = (np.where(seen, transmittance, 0.0).sum(0) / np.maximum(count, 1))[count > 0]
+  return out
 
 
 def main(argv):
@@ -84,6 +104,8 @@ def main(argv):
   m = config.model
   voxel_edge = float(max(m.voxel_size))
   alphas, near_hits, far_hits, depths, true_depths = [], [], [], [], []
+  hidden = {}
+  feat_hw = (-(-config.data.image_size[0] // m.feature_stride), -(-config.data.image_size[1] // m.feature_stride))
   for index, host_batch in enumerate(loader):
     if index >= _SCENES.value:
       break
@@ -91,14 +113,28 @@ def main(argv):
     out = jax.device_get(run(variables, batch))
     alpha, observed = np.asarray(out['alpha'][0]), np.asarray(out['count'][0]) > 0
     alphas.append(alpha[observed])
+    points = np.asarray(geometry.voxel_points(jnp.asarray(host_batch['origin'][0]), m.n_voxels, m.voxel_size))
+    near_mask = free_mask = None
     if settings is not None:
       scene_id = str(host_batch['scene_id'][0])
       split_name, scene_index = scene_id.rsplit('_', 1)
       room = synthetic.generate_room(settings, split_name, int(scene_index))
-      points = np.asarray(geometry.voxel_points(jnp.asarray(host_batch['origin'][0]), m.n_voxels, m.voxel_size))
       near, far = surface_shares(room, points, alpha, observed, voxel_edge)
       near_hits.append(near)
       far_hits.append(far)
+      distance, free = synthetic.surface_distance(room, points.reshape(-1, 3))
+      near_mask = observed.reshape(-1) & (distance <= voxel_edge)
+      free_mask = observed.reshape(-1) & free & (distance > FREE_DISTANCE)
+    world2cam = batch['world2cam'][0]
+    transmittance = lifting.view_transmittance(alpha, points[0, 0, 0], m.voxel_size, world2cam, points,
+                                               n_steps=m.visibility_steps)
+    seen = lifting.lifted_views(world2cam, geometry.scale_intrinsics(batch['intrinsics'][0], 1.0 / m.feature_stride),
+                                points, feat_hw)
+    views = transmittance.shape[0]
+    shares = hidden_shares(np.asarray(transmittance).reshape(views, -1), np.asarray(seen).reshape(views, -1),
+                           near_mask, free_mask)
+    for key, values in shares.items():
+      hidden.setdefault(key, []).append(values)
     if 'nerf' in out:
       valid = np.asarray(out['nerf']['valid'][0]).astype(bool)
       true = np.asarray(out['nerf']['target_depth'][0])
@@ -112,6 +148,12 @@ def main(argv):
   if near_hits:
     record['surface_alpha_above_0.5'] = round(float(np.mean(np.concatenate(near_hits))), 3)
     record['free_alpha_above_0.5'] = round(float(np.mean(np.concatenate(far_hits))), 3)
+  joined = {key: np.concatenate(values) for key, values in hidden.items()}
+  for key, name in (('all', 'hidden_views'), ('near', 'surface_hidden_views'), ('free', 'free_hidden_views')):
+    if key in joined and joined[key].size:
+      record[name] = round(float(np.mean(joined[key])), 3)
+  if 'reach' in joined:
+    record['views_reaching'] = round(float(np.mean(joined['reach'])), 3)
   if depths:
     depth, true = np.concatenate(depths), np.concatenate(true_depths)
     record['rendered_depth'] = _quantiles(depth)
