@@ -173,7 +173,8 @@ class NeRFDet(nn.Module):
       raise ValueError(f'P2 is {feat_h}x{feat_w} for {height}x{width} images; expected stride {stride}.')
     p2 = p2.astype(jnp.float32).reshape((num_scenes, num_views, feat_h, feat_w, -1))
 
-    # ---- Lifting: per-voxel mean of P2 over the views that see the voxel, and the view count.
+    # ---- Lifting: per-voxel mean of P2 over the views that see the voxel, and the view count (with
+    # model.view_visibility after the opacity, each view weighted by its transmittance to the voxel).
     world2cam = batch['world2cam'].astype(jnp.float32)
     intrinsics = batch['intrinsics'].astype(jnp.float32)
     feat_intrinsics = geometry.scale_intrinsics(intrinsics, 1.0 / stride)
