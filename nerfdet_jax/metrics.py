@@ -1,4 +1,5 @@
-"""Evaluation metrics, host side, plain numpy: indoor 3D detection mAP, PSNR, SSIM and depth errors.
+"""Evaluation metrics, host side, plain numpy: indoor 3D detection mAP, PSNR, SSIM, depth errors, and the share of
+the lifted views an opacity hides.
 
 Detection follows the original's protocol (mmdetection3d `indoor_eval`, docs/conventions.md): per class, VOC
 all-point ("area") AP at IoU thresholds 0.25 and 0.5 with a strict `IoU > threshold`, greedy matching without
@@ -437,3 +438,18 @@ def depth_metrics(pred, gt, mask=None) -> dict[str, float]:
       delta_1_25=float(np.mean(positive & (ratio < 1.25))),
       mae=float(np.mean(np.abs(error))),
   )
+
+
+def hidden_view_shares(transmittance: np.ndarray, seen: np.ndarray, near: np.ndarray | None,
+                       free: np.ndarray | None) -> dict[str, np.ndarray]:
+  """Per (voxel, view) pair the lifting reads: is the view hidden (T < 0.5)? transmittance, seen: [V, P] (seen:
+  the view reads the voxel); near / free: [P] voxel masks or None. Returns the hidden indicators of all pairs and
+  of the near / free voxels' pairs, and per voxel seen by a view sum_v T_v / count."""
+  hidden = transmittance < 0.5
+  out = {'all': hidden[seen]}
+  if near is not None:
+    out['near'] = hidden[seen & near[None]]
+    out['free'] = hidden[seen & free[None]]
+  count = seen.sum(0)
+  out['reach'] = (np.where(seen, transmittance, 0.0).sum(0) / np.maximum(count, 1))[count > 0]
+  return out

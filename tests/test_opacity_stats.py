@@ -1,8 +1,6 @@
-"""tools/opacity_stats.py: the views' transmittance shares by hand, and the tool on a freshly initialised tiny
-model."""
+"""tools/opacity_stats.py: the views' transmittance shares (metrics.hidden_view_shares) by hand, and the tool on
+a freshly initialised tiny model."""
 
-import functools
-import importlib.util
 import json
 import os
 import subprocess
@@ -11,18 +9,10 @@ import sys
 import numpy as np
 
 from nerfdet_jax import config_utils
+from nerfdet_jax import metrics
 from tests import helpers
 
 TOOL = os.path.join(config_utils.REPO_ROOT, 'tools', 'opacity_stats.py')
-
-
-@functools.cache
-def _tool():
-  # Loaded once: its absl flags may be defined only once per process.
-  spec = importlib.util.spec_from_file_location('opacity_stats', TOOL)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module
 
 
 def test_hidden_shares_by_hand():
@@ -36,13 +26,13 @@ def test_hidden_shares_by_hand():
                    [True, True, False, False]])
   near = np.array([True, False, False, True])
   free = np.array([False, True, False, False])
-  shares = _tool().hidden_shares(transmittance, seen, near, free)
+  shares = metrics.hidden_view_shares(transmittance, seen, near, free)
   # Pairs read: (0,0) 1.0, (0,1) 0.1, (1,0) 0.2, (1,3) 0.4, (2,0) 0.6, (2,1) 0.9 -> hidden 0.1, 0.2, 0.4.
   assert sorted(shares['all'].tolist()) == [False, False, False, True, True, True]
   assert sorted(shares['near'].tolist()) == [False, False, True, True]       # (0,0), (1,0), (1,3), (2,0)
   assert sorted(shares['free'].tolist()) == [False, True]                    # (0,1), (2,1)
   np.testing.assert_allclose(np.sort(shares['reach']), np.sort([1.8 / 3, 1.0 / 2, 0.4]))
-  assert 'near' not in _tool().hidden_shares(transmittance, seen, None, None)
+  assert 'near' not in metrics.hidden_view_shares(transmittance, seen, None, None)
 
 
 def test_the_tool_reports_the_views_transmittance(tmp_path):

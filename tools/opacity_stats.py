@@ -29,6 +29,7 @@ from nerfdet_jax import checkpoint
 from nerfdet_jax import cli
 from nerfdet_jax import geometry
 from nerfdet_jax import lifting
+from nerfdet_jax import metrics
 from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
 from nerfdet_jax.data import pipeline
@@ -55,21 +56,6 @@ def surface_shares(room: synthetic.Room, points: np.ndarray, alpha: np.ndarray, 
   near = observed & (distance <= voxel_edge)
   far = observed & free & (distance > FREE_DISTANCE)
   return alpha[near] > 0.5, alpha[far] > 0.5
-
-
-def hidden_shares(transmittance: np.ndarray, seen: np.ndarray, near: np.ndarray | None,
-                  free: np.ndarray | None) -> dict[str, np.ndarray]:
-  """Per (voxel, view) pair the lifting reads: is the view hidden (T < 0.5)? transmittance, seen: [V, P] (seen:
-  the view reads the voxel); near / free: [P] voxel masks or None. Returns the hidden indicators of all pairs and
-  of the near / free voxels' pairs, and per voxel seen by a view sum_v T_v / count."""
-  hidden = transmittance < 0.5
-  out = {'all': hidden[seen]}
-  if near is not None:
-    out['near'] = hidden[seen & near[None]]
-    out['free'] = hidden[seen & free[None]]
-  count = seen.sum(0)
-  out['reach'] = (np.where(seen, transmittance, 0.0).sum(0) / np.maximum(count, 1))[count > 0]
-  return out
 
 
 def main(argv):
@@ -131,8 +117,8 @@ def main(argv):
     seen = lifting.lifted_views(world2cam, geometry.scale_intrinsics(batch['intrinsics'][0], 1.0 / m.feature_stride),
                                 points, feat_hw)
     views = transmittance.shape[0]
-    shares = hidden_shares(np.asarray(transmittance).reshape(views, -1), np.asarray(seen).reshape(views, -1),
-                           near_mask, free_mask)
+    shares = metrics.hidden_view_shares(np.asarray(transmittance).reshape(views, -1),
+                                        np.asarray(seen).reshape(views, -1), near_mask, free_mask)
     for key, values in shares.items():
       hidden.setdefault(key, []).append(values)
     if 'nerf' in out:
