@@ -37,19 +37,23 @@ def _project_np(points, world2cam, intrinsics):
   return pix[:, :2] / np.maximum(pix[:, 2:3], 1e-8), cam[:, 2]
 
 
-def _lift_naive(features, world2cam, intrinsics, points):
-  """Stacked, per-view numpy loop of the nearest-pixel mean."""
+def _lift_naive(features, world2cam, intrinsics, points, weights=None):
+  """Stacked, per-view numpy loop of the nearest-pixel mean, weighted by `weights` [V, N] when given (sum seen w f /
+  sum seen w): (mean, count of the views that see each point)."""
   n_views, height, width, channels = features.shape
+  weights = np.ones((n_views, len(points))) if weights is None else weights
   total = np.zeros((len(points), channels))
   count = np.zeros(len(points))
+  weight_sum = np.zeros(len(points))
   for view in range(n_views):
     uv, depth = _project_np(points, world2cam[view], intrinsics[view])
     for index in range(len(points)):
       u, v = np.round(uv[index])  # numpy rounds half to even, like torch
       if 0 <= u < width and 0 <= v < height and depth[index] > 0:
-        total[index] += features[view, int(v), int(u)]
+        total[index] += weights[view, index] * features[view, int(v), int(u)]
+        weight_sum[index] += weights[view, index]
         count[index] += 1
-  mean = np.where(count[:, None] > 0, total / np.maximum(count, 1)[:, None], 0.0)
+  mean = np.where(weight_sum[:, None] > 0, total / np.where(weight_sum > 0, weight_sum, 1)[:, None], 0.0)
   return mean, count
 
 
@@ -170,21 +174,6 @@ def test_lift_rejects_mismatched_views():
     lifting.lift_views(features, world2cam[:2], intrinsics, points)
 
 
-def _lift_weighted_naive(features, world2cam, intrinsics, points, weights):
-  """Per-view numpy loop of the weighted nearest-pixel mean: sum seen w f / sum seen w."""
-  n_views, height, width, channels = features.shape
-  total = np.zeros((len(points), channels))
-  weight_sum = np.zeros(len(points))
-  for view in range(n_views):
-    uv, depth = _project_np(points, world2cam[view], intrinsics[view])
-    for index in range(len(points)):
-      u, v = np.round(uv[index])
-      if 0 <= u < width and 0 <= v < height and depth[index] > 0:
-        total[index] += weights[view, index] * features[view, int(v), int(u)]
-        weight_sum[index] += weights[view, index]
-  return np.where(weight_sum[:, None] > 0, total / np.where(weight_sum > 0, weight_sum, 1)[:, None], 0.0)
-
-
 def test_lift_view_weights_weighted_mean_and_gradient():
   features, world2cam, intrinsics, points = _scene(5, 12, 16, 3, 48, seed=4)
   rng = np.random.default_rng(5)
@@ -196,7 +185,7 @@ def test_lift_view_weights_weighted_mean_and_gradient():
   np.testing.assert_array_equal(np.asarray(lifting.lifted_views(world2cam, intrinsics, points, (12, 16))).sum(0),
                                 count)
   assert plain_count[10] > 0 and np.all(np.asarray(mean)[10] == 0)
-  np.testing.assert_allclose(mean, _lift_weighted_naive(features, world2cam, intrinsics, points, weights),
+  np.testing.assert_allclose(mean, _lift_naive(features, world2cam, intrinsics, points, weights)[0],
                              rtol=1e-5, atol=1e-6)
   # Equal weights give the plain mean, whatever their value; unequal ones do not.
   equal = lifting.lift_views(features, world2cam, intrinsics, points, view_weights=np.full((5, 48), 0.3))[0]
