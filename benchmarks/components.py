@@ -162,9 +162,8 @@ def lifting_case(config, rng):
   def forward(features, world2cam, intrinsics, points):
     weights = None
     if m.view_visibility:
-      transmittance = lifting.view_transmittance(alpha, points[0, 0, 0], m.voxel_size, world2cam, points,
-                                                 n_steps=m.visibility_steps, remat=m.lift_remat)
-      weights = m.visibility_floor + (1.0 - m.visibility_floor) * transmittance
+      weights = lifting.visibility_weights(alpha, points, m.voxel_size, world2cam, m.visibility_floor,
+                                           n_steps=m.visibility_steps, remat=m.lift_remat)
     return lifting.lift_views(features, world2cam, intrinsics, points, view_weights=weights, remat=m.lift_remat)
 
   def forward_backward(features, world2cam, intrinsics, points, cotangent):

@@ -191,6 +191,16 @@ def view_transmittance(alpha: Array, lower: Array, spacing: Sequence[float], wor
   return jnp.reshape(transmittance, (world2cam.shape[0],) + lead_shape)
 
 
+def visibility_weights(alpha: Array, points: Array, spacing: Sequence[float], world2cam: Array, floor: float, *,
+                       n_steps: int = 32, remat: bool = True) -> Array:
+  """`lift_views`' view_weights of `model.view_visibility`: f + (1 - f) T_v, T_v each view's
+  `view_transmittance` to the lattice points `points` [X, Y, Z, 3] through their opacity `alpha` [X, Y, Z]
+  (the lattice's lower corner is points[0, 0, 0]), f = `floor` the weight of a view the opacity hides."""
+  transmittance = view_transmittance(alpha, points[0, 0, 0], spacing, world2cam, points, n_steps=n_steps,
+                                     remat=remat)
+  return floor + (1.0 - floor) * transmittance
+
+
 def bilinear_sample(image: Array, uv: Array) -> Array:
   """Bilinear sample of one map at continuous pixel coordinates, pixel centres at integers.
 

@@ -43,6 +43,16 @@ def normalize_images(images: jax.Array) -> jax.Array:
   return (images.astype(jnp.float32) - mean) / std
 
 
+def lifted_map_hw(config: ml_collections.ConfigDict) -> tuple[int, int]:
+  """The size of the P2 map the lifting reads: P2 of the padded frames (ceil(size / stride)), or with
+  config.model.original.unpadded_lifting the original's slice to the unpadded frame."""
+  stride = int(config.model.feature_stride)
+  if config.model.original.unpadded_lifting:
+    hw = unpadded_hw(config)
+    return hw[0] // stride, hw[1] // stride
+  return tuple(-(-int(s) // stride) for s in config.data.image_size)
+
+
 def unpadded_hw(config: ml_collections.ConfigDict) -> tuple[int, int]:
   """The frames' size before padding that the original's computation refers to (config.model.original.image_hw,
   or data.image_size when that is (0, 0))."""
@@ -173,23 +183,22 @@ class NeRFDet(nn.Module):
       raise ValueError(f'P2 is {feat_h}x{feat_w} for {height}x{width} images; expected stride {stride}.')
     p2 = p2.astype(jnp.float32).reshape((num_scenes, num_views, feat_h, feat_w, -1))
 
-    # ---- Lifting: per-voxel mean of P2 over the views that see the voxel, and the view count (with
-    # model.view_visibility after the opacity, each view weighted by its transmittance to the voxel).
+    # ---- Lifting (after the opacity, which model.view_visibility weights its views by): per-voxel mean of P2
+    # over the views that see the voxel, and the view count.
     world2cam = batch['world2cam'].astype(jnp.float32)
     intrinsics = batch['intrinsics'].astype(jnp.float32)
     feat_intrinsics = geometry.scale_intrinsics(intrinsics, 1.0 / stride)
     points = jax.vmap(lambda o: geometry.voxel_points(o, m.n_voxels, m.voxel_size))(batch['origin'])
-    lift = lambda f, w, k, p: lifting.lift_views(f, w, k, p, remat=m.lift_remat)
+    lift = lambda f, w, k, p, weights: lifting.lift_views(f, w, k, p, view_weights=weights, remat=m.lift_remat)
     # The original lifts from P2 sliced to the unpadded image (59 of the 60 rows of a 239-row frame).
-    lifted_p2 = p2[:, :, :hw[0] // stride, :hw[1] // stride] if original.unpadded_lifting else p2
+    lifted_hw = lifted_map_hw(cfg)
+    lifted_p2 = p2[:, :, :lifted_hw[0], :lifted_hw[1]]
     if m.view_visibility and not m.use_opacity:
       raise errors.ConfigError('config.model.view_visibility weights the views by the voxel opacity: set '
                                'config.model.use_opacity=True, or view_visibility=False.')
     if not 0.0 <= m.visibility_floor <= 1.0:
       raise errors.ConfigError(f'config.model.visibility_floor={m.visibility_floor}: use a value in [0, 1] '
                                '(1: every view that sees a voxel counts alike).')
-    if not m.view_visibility:
-      volume, count = jax.vmap(lift)(lifted_p2, world2cam, feat_intrinsics, points)
 
     outputs: dict[str, Any] = {}
     field_fn = density_fn = None
@@ -273,15 +282,16 @@ class NeRFDet(nn.Module):
       outputs['alpha'] = alpha
       # The detection loss's gradient reaches the G-MLP through alpha scaled (0: not at all).
       alpha = scaled_gradient(alpha, n.opacity_grad_scale)
-      if m.view_visibility:
-        # Each view's share of a voxel's features: f + (1 - f) T, T the view's transmittance to the voxel.
-        def visible_lift(f, w, k, p, a):
-          lower = p[0, 0, 0]
-          t = lifting.view_transmittance(a, lower, m.voxel_size, w, p, n_steps=m.visibility_steps,
-                                         remat=m.lift_remat)
-          weights = m.visibility_floor + (1.0 - m.visibility_floor) * t
-          return lifting.lift_views(f, w, k, p, view_weights=weights, remat=m.lift_remat)
-        volume, count = jax.vmap(visible_lift)(lifted_p2, world2cam, feat_intrinsics, points, alpha)
+    # Each view's share of a voxel's features: alike (None), or f + (1 - f) T, T its transmittance to the voxel.
+    view_weights = None
+    if m.view_visibility:
+      view_weights = jax.vmap(lambda a, p, w: lifting.visibility_weights(
+          a, p, m.voxel_size, w, m.visibility_floor, n_steps=m.visibility_steps, remat=m.lift_remat))(
+              alpha, points, world2cam)
+    volume, count = jax.vmap(lift)(lifted_p2, world2cam, feat_intrinsics, points, view_weights)
+    outputs['count'] = count
+
+    if m.use_opacity:
       # volume * alpha[..., None], written as an einsum so that alpha's gradient is a batched dot: XLA:CPU ran
       # the multiply + channel reduction that the broadcast's transpose gives ~25x slower.
       if not 0.0 <= m.opacity_floor <= 1.0:
@@ -298,7 +308,6 @@ class NeRFDet(nn.Module):
             f"config.model.opacity_mode={m.opacity_mode!r}: use 'gate' (the original) or 'concat'.")
     else:
       outputs['alpha'] = jnp.ones_like(count)
-    outputs['count'] = count
     volume = jnp.where(count[..., None] > 0, volume, 0.0)
 
     # ---- 3D neck + head (absent in a NeRF-only model).
