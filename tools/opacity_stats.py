@@ -34,6 +34,7 @@ from nerfdet_jax import train_lib
 from nerfdet_jax.data import builders
 from nerfdet_jax.data import pipeline
 from nerfdet_jax.data import synthetic
+from nerfdet_jax.models import nerfdet
 
 _CKPT = flags.DEFINE_string('ckpt', None, 'training workdir or checkpoint step folder (not needed with --init)')
 _CONFIG = cli.define_config_file('config', None, 'with --init: the config to initialise', lock_config=True)
@@ -48,14 +49,13 @@ def _quantiles(values: np.ndarray) -> list[float] | None:
   return [round(float(q), 3) for q in np.quantile(values, QUANTILES)] if values.size else None
 
 
-def surface_shares(room: synthetic.Room, points: np.ndarray, alpha: np.ndarray, observed: np.ndarray,
-                   voxel_edge: float) -> tuple[np.ndarray, np.ndarray]:
-  """alpha > 0.5 indicators at observed voxels near a surface and in free space > FREE_DISTANCE from one."""
+def surface_masks(room: synthetic.Room, points: np.ndarray, observed: np.ndarray,
+                  voxel_edge: float) -> tuple[np.ndarray, np.ndarray]:
+  """Flat masks of the observed voxels near a surface (within `voxel_edge`) and of those in free space farther
+  than FREE_DISTANCE from one."""
   distance, free = synthetic.surface_distance(room, points.reshape(-1, 3))
-  alpha, observed = alpha.reshape(-1), observed.reshape(-1)
-  near = observed & (distance <= voxel_edge)
-  far = observed & free & (distance > FREE_DISTANCE)
-  return alpha[near] > 0.5, alpha[far] > 0.5
+  observed = observed.reshape(-1)
+  return observed & (distance <= voxel_edge), observed & free & (distance > FREE_DISTANCE)
 
 
 def main(argv):
@@ -91,7 +91,7 @@ def main(argv):
   voxel_edge = float(max(m.voxel_size))
   alphas, near_hits, far_hits, depths, true_depths = [], [], [], [], []
   hidden = {}
-  feat_hw = (-(-config.data.image_size[0] // m.feature_stride), -(-config.data.image_size[1] // m.feature_stride))
+  feat_hw = nerfdet.lifted_map_hw(config)
   for index, host_batch in enumerate(loader):
     if index >= _SCENES.value:
       break
@@ -105,12 +105,9 @@ def main(argv):
       scene_id = str(host_batch['scene_id'][0])
       split_name, scene_index = scene_id.rsplit('_', 1)
       room = synthetic.generate_room(settings, split_name, int(scene_index))
-      near, far = surface_shares(room, points, alpha, observed, voxel_edge)
-      near_hits.append(near)
-      far_hits.append(far)
-      distance, free = synthetic.surface_distance(room, points.reshape(-1, 3))
-      near_mask = observed.reshape(-1) & (distance <= voxel_edge)
-      free_mask = observed.reshape(-1) & free & (distance > FREE_DISTANCE)
+      near_mask, free_mask = surface_masks(room, points, observed, voxel_edge)
+      near_hits.append(alpha.reshape(-1)[near_mask] > 0.5)
+      far_hits.append(alpha.reshape(-1)[free_mask] > 0.5)
     world2cam = batch['world2cam'][0]
     transmittance = lifting.view_transmittance(alpha, points[0, 0, 0], m.voxel_size, world2cam, points,
                                                n_steps=m.visibility_steps)
