@@ -8,6 +8,7 @@
   .venv/bin/python benchmarks/components.py --component=nerf --config=configs/synthetic.py --color_sharpness=1000
   .venv/bin/python benchmarks/components.py --component=step --config=configs/synthetic.py:depth --view_depth_scale=0.5
   .venv/bin/python benchmarks/components.py --component=lifting --config=configs/synthetic.py --view_visibility=1
+  .venv/bin/python benchmarks/components.py --component=step --config=configs/synthetic.py:depth --patch_radius=1
 
 Components (each forward 'fwd' and forward + gradients 'fwd_bwd', as the training step differentiates it):
   backbone   ResNet + FPN P2 on the source views (uint8 -> normalised -> P2); gradients w.r.t. every parameter
@@ -60,9 +61,11 @@ COMPONENTS = ('backbone', 'lifting', 'opacity', 'nerf', 'neck_head', 'decode', '
 
 def _load_config(spec: str, dtype: str | None, conv_impl: str | None, views: int | None,
                  context_channels: int = -1, color_sharpness: float = -1.0, view_depth_scale: float = -1.0,
-                 view_visibility: int = -1):
+                 view_visibility: int = -1, patch_radius: int = -1):
   config = config_utils.load_config(spec)
   config.unlock()
+  if patch_radius >= 0:
+    config.nerf.patch_radius = patch_radius
   if view_visibility >= 0:
     config.model.view_visibility = bool(view_visibility)
   if view_depth_scale >= 0:
@@ -109,9 +112,10 @@ def _gmlp_params(config):
 
 
 def _source_views(config, scene, rng):
-  """rgb01 [V, H, W, 3], mapped features [V, h, w, Cf], world2cam, image intrinsics."""
+  """The colours the statistics read ([V, H, W, 3], or nerf.patch_radius's patches), mapped features [V, h, w,
+  Cf], world2cam, image intrinsics."""
   s = _sizes(config)
-  rgb01 = jnp.asarray(scene['images'], jnp.float32) / 255.0
+  rgb01 = gmlp_lib.statistics_images(config.nerf, jnp.asarray(scene['images'], jnp.float32) / 255.0)
   mapped = _random(rng, (s['views'], s['feat_h'], s['feat_w'], config.nerf.feature_channels))
   return rgb01, mapped, jnp.asarray(scene['world2cam']), jnp.asarray(scene['intrinsics'])
 
@@ -358,16 +362,19 @@ def main():
                       help="override nerf.view_depth_scale, the sources' depth maps (< 0: the config's)")
   parser.add_argument('--view_visibility', type=int, default=-1, choices=(-1, 0, 1),
                       help="override model.view_visibility, the views weighted by transmittance (-1: the config's)")
+  parser.add_argument('--patch_radius', type=int, default=-1,
+                      help="override nerf.patch_radius, the source patches the statistics read (-1: the config's)")
   args = parser.parse_args()
 
   config = _load_config(args.config, args.dtype, args.conv_impl, args.views, args.context_channels,
-                        args.color_sharpness, args.view_depth_scale, args.view_visibility)
+                        args.color_sharpness, args.view_depth_scale, args.view_visibility, args.patch_radius)
   base = {'benchmark': 'components', 'component': args.component, 'config': args.config,
           'dtype': config.model.dtype, 'conv3d_impl': config.model.conv3d_impl, **_sizes(config),
           'context_channels': int(config.nerf.context_channels),
           'color_sharpness': float(config.nerf.color_sharpness),
           'view_depth_scale': float(config.nerf.view_depth_scale),
           'view_visibility': bool(config.model.view_visibility),
+          'patch_radius': int(config.nerf.patch_radius),
           'tag': args.tag, 'machine': common.machine()}
   if args.component == 'step':
     record = dict(base, mode='step', **step_record(config, args.repeats, args.warmup, args.analyse_only))

@@ -165,6 +165,11 @@ def base_config() -> ml_collections.ConfigDict:
   n.contrast_radius = 0                 # > 0: the G-MLP also reads `lifting.variance_contrast` of the colour
                                         # variance, over +-radius samples along each ray and +-radius voxels along
                                         # each grid axis (a comparison with the points around; original: 0, none)
+  n.patch_radius = 0                    # > 0: the statistics read a patch of (2 r + 1)^2 source pixels around each
+                                        # projection, the pixel's own first, instead of its colour alone: the
+                                        # mean and exp(-k var) of every patch channel (`lifting.patch_colors`; the
+                                        # original: 0, the pixel's colour)
+  n.patch_step = 1                      # pixels between the patch's samples
   n.context_channels = 0                # > 0: the density gets a spatial context, a 3D CNN over the view
                                         # statistics of a lattice over the detector's grid, sampled trilinearly
                                         # at every field point and appended to its statistics
@@ -318,7 +323,7 @@ def _nerf_original(c: ml_collections.ConfigDict) -> None:
   n.color_mode, n.variance_scale, n.n_importance, n.opacity_grad_scale = 'mlp', 1.0, 0, 1.0
   n.rgb_variance_scale, n.pe_freqs, n.color_pe_freqs, n.depth_weight = 0.0, 10, -1, 1.0
   n.contrast_radius, n.photometric_loss, n.context_channels, n.color_sharpness = 0, 'l2', 0, 0.0
-  n.depth_loss, n.depth_error = 'expected', 'l1'
+  n.depth_loss, n.depth_error, n.patch_radius = 'expected', 'l1', 0
   c.optim.nerf_lr_mult = 1.0            # the original trains every parameter at one rate
   c.eval.nvs_color_sharpness = -1.0     # and renders its C-MLP colour (no image-based colour to weight)
   c.model.opacity_floor = 0.0

@@ -324,7 +324,8 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
 
   Args:
     points: [N, 3] world metres.
-    images: [V, H, W, 3] float RGB in [0, 1].
+    images: [V, H, W, 3] float RGB in [0, 1], or their `patch_colors` [V, H, W, 3 P] (the colour channels then
+      are the patch's, the pixel's own first).
     features: [V, h, w, Cf] float feature maps at stride `feature_stride` (the 32-ch `mapping` of P2).
     world2cam: [V, 4, 4] world -> camera.
     intrinsics: [V, 3, 3] at image resolution.
@@ -340,7 +341,8 @@ def view_statistics(points: Array, images: Array, features: Array, world2cam: Ar
 
   Returns:
     stats: [N, 2 * (3 + Cf)] float32 = [rgb_mean(3), feat_mean(Cf), exp(-k rgb_var)(3), exp(-k feat_var)(Cf)],
-      population variance (divided by the number of observing views).
+      population variance (divided by the number of observing views); with patch colours 3 P in the place of
+      each 3, the colour k for all of them.
     n_views: [N] float32, the number of views that observe each point.
   """
   stats, n_views, _ = _scan_statistics(points, images, features, world2cam, intrinsics, feature_stride,
@@ -404,8 +406,9 @@ def _scan_statistics(points: Array, images: Array, features: Array | None, world
   is given) and the direction-weighted colours (when `directions` is given), over the views that observe each
   point. Returns (stats or None, n_views, colors or None)."""
   _check_views('images', images, world2cam, intrinsics)
-  if images.shape[-1] != 3:
-    raise ValueError(f'images must be RGB [V, H, W, 3], got shape {images.shape}.')
+  if images.shape[-1] < 3 or images.shape[-1] % 3:
+    raise ValueError(f'images must be RGB [V, H, W, 3] (or `patch_colors` of it, [V, H, W, 3 P]), got shape '
+                     f'{images.shape}.')
   if not jnp.issubdtype(images.dtype, jnp.floating):
     raise TypeError(f'images must be float RGB in [0, 1], got dtype {images.dtype}: divide uint8 images by 255.')
   if features is not None and (features.ndim != 4 or features.shape[0] != images.shape[0]):
@@ -423,8 +426,9 @@ def _scan_statistics(points: Array, images: Array, features: Array | None, world
   init = {'count': jnp.zeros((n_points,), jnp.float32)}
   xs = {'image': images, 'world2cam': world2cam, 'intrinsics': intrinsics}
 
+  n_colors = images.shape[-1]
   if features is not None:
-    n_channels = 3 + features.shape[-1]
+    n_channels = n_colors + features.shape[-1]
     shift = jax.lax.stop_gradient(jnp.concatenate([
         jnp.mean(images, axis=(0, 1, 2), dtype=jnp.float32),
         jnp.mean(features, axis=(0, 1, 2), dtype=jnp.float32)]))
@@ -467,7 +471,8 @@ def _scan_statistics(points: Array, images: Array, features: Array | None, world
       new_top = jnp.maximum(top, score)
       decay = jnp.exp(top - new_top)
       weight = jnp.where(observed, jnp.exp(score - new_top), 0.0)
-      new['color_sum'] = carry['color_sum'] * decay[:, None] + weight[:, None] * color.astype(jnp.float32)
+      new['color_sum'] = (carry['color_sum'] * decay[:, None]
+                          + weight[:, None] * color[:, :3].astype(jnp.float32))
       new['weight_sum'] = carry['weight_sum'] * decay + weight
       new['top'] = new_top
     return new, None
@@ -483,8 +488,8 @@ def _scan_statistics(points: Array, images: Array, features: Array | None, world
     mean = jnp.where(seen, centred_mean + shift, 0.0)
     if isinstance(variance_scale, (tuple, list)):
       k_rgb, k_features = variance_scale
-      scale = jnp.concatenate([jnp.full((3,), k_rgb, jnp.float32),
-                               jnp.full((n_channels - 3,), k_features, jnp.float32)])
+      scale = jnp.concatenate([jnp.full((n_colors,), k_rgb, jnp.float32),
+                               jnp.full((n_channels - n_colors,), k_features, jnp.float32)])
     else:
       scale = variance_scale
     exp_neg_var = jnp.where(seen, jnp.exp(-scale * variance), 0.0)
@@ -544,10 +549,55 @@ def variance_contrast(variance: Array, radius: int, floor: float = CONTRAST_FLOO
   return (lowest + floor) / (variance + floor)
 
 
-def statistics_width(feature_channels: int, contrast_radius: int = 0) -> int:
-  """Channels per point of `view_statistics` (mean and exp(-k var) of RGB and the features) and, with
-  contrast_radius > 0, the contrast `with_variance_contrast` appends."""
-  return 2 * (3 + feature_channels) + (1 if contrast_radius > 0 else 0)
+def statistics_width(feature_channels: int, contrast_radius: int = 0, color_channels: int = 3) -> int:
+  """Channels per point of `view_statistics` (mean and exp(-k var) of the `color_channels` colours, 3 or those
+  of `patch_colors`, and of the features) and, with contrast_radius > 0, the contrast `with_variance_contrast`
+  appends."""
+  return 2 * (color_channels + feature_channels) + (1 if contrast_radius > 0 else 0)
+
+
+def patch_channels(radius: int) -> int:
+  """Colour channels per pixel of `patch_colors` at this radius (3 at radius 0: the pixel's own RGB)."""
+  if radius < 0:
+    raise ValueError(f'the patch radius must be >= 0 (config.nerf.patch_radius), got {radius}.')
+  return 3 * (2 * radius + 1) ** 2
+
+
+def patch_colors(images: Array, radius: int, step: int = 1) -> Array:
+  """Each pixel's RGB followed by the RGB of the pixels around it: a patch descriptor the statistics read.
+
+  The (2 r + 1)^2 pixels at offsets (dx, dy) * step, dx, dy in [-r, r], row by row, the pixel itself first (so
+  channels 0-2 stay its colour, which the mean colour, the direction-weighted colour and the colour variance of
+  `rgb_variance` read); offsets past the border repeat the border pixel. Fed to `view_statistics` in the place of
+  the images, the statistics get the mean and exp(-k var) over the views of every patch channel: where the
+  projections of a point land on the same surface, the whole patch agrees across the views, which a single pixel
+  of a smooth texture cannot say; a point off the surface gets patches shifted by the parallax, and their
+  variance grows with the texture's gradient as well as its values.
+
+  Args:
+    images: [..., H, W, 3] float RGB.
+    radius: r >= 0 (0 returns the images).
+    step: pixels between the patch's samples, >= 1.
+
+  Returns:
+    [..., H, W, 3 (2 r + 1)^2], the images' dtype.
+  """
+  patch_channels(radius)
+  if step < 1:
+    raise ValueError(f'the patch step must be >= 1 pixel (config.nerf.patch_step), got {step}.')
+  if radius == 0:
+    return images
+  if images.shape[-1] != 3:
+    raise ValueError(f'patch_colors needs RGB images [..., H, W, 3], got shape {images.shape}.')
+  height, width = images.shape[-3:-1]
+  reach = radius * step
+  pad = [(0, 0)] * (images.ndim - 3) + [(reach, reach), (reach, reach), (0, 0)]
+  padded = jnp.pad(images, pad, mode='edge')
+  offsets = [(0, 0)] + [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)
+                        if (dy, dx) != (0, 0)]
+  shifted = [padded[..., reach + dy * step:reach + dy * step + height, reach + dx * step:reach + dx * step + width, :]
+             for dy, dx in offsets]
+  return jnp.concatenate(shifted, axis=-1)
 
 
 def with_variance_contrast(stats: Array, n_views: Array, radius: int, shape: Sequence[int],

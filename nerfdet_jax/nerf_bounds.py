@@ -13,7 +13,9 @@ For one held-out target view and its source views, without any learning:
                   the target's true depths (plane_weighted).
   min_variance    along each ray (the rendering's deterministic samples), the sample whose colour varies least
                   across the sources that see it, and its mean colour: a hand-made "density" from the
-                  consistency cue alone. Its depth is scored too.
+                  consistency cue alone. Its depth is scored too. With a patch radius r > 0 the variance is
+                  that of the sources' (2 r + 1)^2-pixel patches around the projections (`lifting.
+                  patch_colors`, what `nerf.patch_radius` gives the field), per pixel of the patch.
   constant        every pixel the target's own mean colour: the floor a blur reaches.
 
 Each gives PSNR / SSIM (`metrics.psnr`, `metrics.ssim`) on the margin-cropped view; depth where it has one. Used by
@@ -42,20 +44,24 @@ def colour_statistics(points: jax.Array, images: jax.Array, world2cam: jax.Array
 
   Args:
     points: [N, 3] world metres.
-    images: [V, H, W, 3] float RGB in [0, 1]; world2cam [V, 4, 4]; intrinsics [V, 3, 3] at image resolution.
+    images: [V, H, W, 3] float RGB in [0, 1], or their `lifting.patch_colors` [V, H, W, 3 P]; world2cam [V, 4, 4];
+      intrinsics [V, 3, 3] at image resolution.
     chunk: points per `lax.map` batch.
 
   Returns:
-    mean [N, 3], variance [N] (sum over the channels of the population variance), n_views [N].
+    mean [N, 3] (of the pixel's own colour), variance [N] (the sum over the channels of the population variance,
+    divided by P: per pixel of a patch), n_views [N].
   """
   features = jnp.zeros(images.shape[:1] + (1, 1, 1), jnp.float32)
+  n_colors = images.shape[-1]
+  half = n_colors + 1
 
   def one(point):
     stats, n_views = lifting.view_statistics(point[None], images, features, world2cam, intrinsics, 1.0,
                                              remat=False)
     # exp(-var) of the colour channels, undone: var = -log(exp(-var)).
-    variance = -jnp.log(jnp.maximum(stats[0, 4:7], 1e-30))
-    return stats[0, :3], jnp.sum(variance), n_views[0]
+    variance = -jnp.log(jnp.maximum(stats[0, half:half + n_colors], 1e-30))
+    return stats[0, :3], jnp.sum(variance) * (3.0 / n_colors), n_views[0]
 
   return jax.lax.map(one, points, batch_size=chunk)
 
@@ -107,7 +113,7 @@ _min_variance_colours = jax.jit(_min_variance_colours, static_argnames=('near', 
 def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intrinsics: np.ndarray,
                 target_world2cam: np.ndarray, images: np.ndarray, world2cam: np.ndarray, intrinsics: np.ndarray, *,
                 near: float, far: float, n_samples: int, margin: int, min_views: int = 2,
-                color_sharpness: float = 0.0) -> dict[str, float]:
+                color_sharpness: float = 0.0, patch_radius: int = 0, patch_step: int = 1) -> dict[str, float]:
   """The three references for one target view (module docstring).
 
   Args:
@@ -117,6 +123,7 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
     near, far, n_samples: the deterministic samples of the rendering; margin: the crop at each border.
     min_views: sources a point needs to count as observed.
     color_sharpness: > 0: also the weighted references (module docstring).
+    patch_radius, patch_step: > 0: the lowest-variance sample compares the sources' patches (module docstring).
 
   Returns:
     dict with {true_depth, min_variance, constant}_{psnr, ssim} (and {true_depth, min_variance, plane}_weighted_{psnr,
@@ -142,8 +149,9 @@ def view_bounds(target_image: np.ndarray, target_depth: np.ndarray, target_intri
   constant = np.broadcast_to(image_mean, shape)
   out['constant_psnr'], out['constant_ssim'] = metrics.psnr(constant, gt), metrics.ssim(constant, gt)
 
+  patches = lifting.patch_colors(sources, int(patch_radius), int(patch_step))
   colour, t_best, found = jax.device_get(_min_variance_colours(
-      pixels, target_intrinsics, target_world2cam, sources, world2cam, intrinsics, near=float(near),
+      pixels, target_intrinsics, target_world2cam, patches, world2cam, intrinsics, near=float(near),
       far=float(far), n_samples=int(n_samples), min_views=int(min_views)))
   colour = np.where(found[:, None], colour, image_mean).reshape(shape)
   out['min_variance_psnr'], out['min_variance_ssim'] = metrics.psnr(colour, gt), metrics.ssim(colour, gt)

@@ -1,7 +1,8 @@
 """tools/field_probe.py end to end on the tiny synthetic config: it trains the field alone, renders the held-out
 view and writes one line per evaluation (stdout and <workdir>/metrics.jsonl), the foreground / background depth
 consistent with the whole view's. It runs with the density's context on (the probe's one optional branch: the
-context CNN's parameters trained beside the G-MLP's)."""
+context CNN's parameters trained beside the G-MLP's) and with the sources' patches (`nerf.patch_radius`), which
+widen both the context's and the G-MLP's inputs."""
 
 import json
 import os
@@ -23,7 +24,8 @@ def test_probe_trains_renders_and_splits_the_depth(tmp_path):
   done = subprocess.run(
       [sys.executable, tool, '--config=configs/synthetic.py:tiny', '--steps=3', '--scenes=1', '--seed=0',
        f'--workdir={workdir}', f'--config.data.root={tmp_path / "rooms"}',
-       f'--config.data.data_dir={tmp_path / "tfds"}', '--config.nerf.context_channels=4'],
+       f'--config.data.data_dir={tmp_path / "tfds"}', '--config.nerf.context_channels=4',
+       '--config.nerf.patch_radius=1'],
       cwd=config_utils.REPO_ROOT, capture_output=True, text=True, env=helpers.subprocess_env(1), timeout=900,
       check=False)
   assert done.returncode == 0, done.stderr[-4000:]

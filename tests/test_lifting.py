@@ -75,7 +75,7 @@ def _statistics_naive(points, images, features, world2cam, intrinsics, stride, d
   """Per point: gather the observed views' samples, then numpy mean / population variance over them; with
   `depth_scale` s the last feature channel is a depth map D, replaced by exp(-((z - D) / s)^2)."""
   height, width = images.shape[1:3]
-  channels = 3 + features.shape[-1]
+  channels = images.shape[-1] + features.shape[-1]
   stats = np.zeros((len(points), 2 * channels))
   n_views = np.zeros(len(points))
   for index in range(len(points)):
@@ -716,6 +716,79 @@ def test_direction_weighted_colors_equal_naive_loop_and_gradient(remat):
   check_grads(lambda im: fn(im)[0], (images,), order=1, modes=['rev'], atol=1e-2, rtol=1e-2)
   grad = jax.grad(lambda im: jnp.sum(fn(im)[0]))(images)
   np.testing.assert_allclose(np.sum(grad), 3 * (want_count > 0).sum(), rtol=1e-4)
+
+
+def _patch_naive(images, radius, step):
+  """Pixel by pixel: the RGB at (row + dy step, column + dx step), indices clamped into the image, the offset
+  (0, 0) first, then the others row by row."""
+  n_views, height, width, _ = images.shape
+  offsets = [(0, 0)] + [(dy, dx) for dy in range(-radius, radius + 1) for dx in range(-radius, radius + 1)
+                        if (dy, dx) != (0, 0)]
+  out = np.zeros((n_views, height, width, 3 * len(offsets)), images.dtype)
+  for view in range(n_views):
+    for row in range(height):
+      for column in range(width):
+        for index, (dy, dx) in enumerate(offsets):
+          r = min(max(row + dy * step, 0), height - 1)
+          c = min(max(column + dx * step, 0), width - 1)
+          out[view, row, column, 3 * index:3 * index + 3] = images[view, r, c]
+  return out
+
+
+@pytest.mark.parametrize('radius, step', [(1, 1), (1, 2), (2, 1)])
+def test_patch_colors_against_a_pixel_loop(radius, step):
+  images = np.random.default_rng(radius * 10 + step).uniform(size=(2, 5, 7, 3)).astype(np.float32)
+  got = np.asarray(lifting.patch_colors(jnp.asarray(images), radius, step))
+  assert got.shape == (2, 5, 7, lifting.patch_channels(radius))
+  np.testing.assert_array_equal(got, _patch_naive(images, radius, step))
+  np.testing.assert_array_equal(got[..., :3], images)          # the pixel's own colour first
+  # By hand, one pixel of a 1-view id image at radius 1, step 2: (row 1, column 0) reads rows -1 -> 0, 1, 3 and
+  # columns -2 -> 0, 0, 2.
+  ids = np.arange(5 * 7, dtype=np.float32).reshape(1, 5, 7, 1).repeat(3, -1)
+  patch = np.asarray(lifting.patch_colors(jnp.asarray(ids), 1, 2))[0, 1, 0, ::3]
+  np.testing.assert_array_equal(patch, [7, 0, 0, 2, 7, 9, 21, 21, 23])
+  np.testing.assert_array_equal(lifting.patch_colors(jnp.asarray(images), 0), images)
+  with pytest.raises(ValueError, match='patch_radius'):
+    lifting.patch_colors(jnp.asarray(images), -1)
+  with pytest.raises(ValueError, match='patch_step'):
+    lifting.patch_colors(jnp.asarray(images), 1, 0)
+
+
+@pytest.mark.parametrize('remat', [True, False])
+def test_view_statistics_of_patch_colours_equal_the_naive_loop(remat):
+  """Patch colours in the place of the images: the mean and exp(-k var) of every patch channel over the views
+  that observe the point, the colour k for all of them; the colour read back, the direction-weighted colour and
+  the colour variance are the pixel's own."""
+  stride = 4
+  features, world2cam, intrinsics, points = _scene(6, 24, 32, 5, 48, seed=4, stride=stride)
+  images = np.random.default_rng(5).uniform(size=(6, 24, 32, 3)).astype(np.float32)
+  patches = _patch_naive(images, 1, 2)
+  k_rgb, k_features = 3.0, 0.5
+  stats, n_views = lifting.view_statistics(points, jnp.asarray(patches), features, world2cam, intrinsics, stride,
+                                           variance_scale=(k_rgb, k_features), remat=remat)
+  want, want_views = _statistics_naive(points, patches, features, world2cam, intrinsics, stride)
+  width = lifting.statistics_width(5, color_channels=27)
+  assert stats.shape == (48, width) == (48, 2 * (27 + 5))
+  np.testing.assert_array_equal(n_views, want_views)
+  half = width // 2
+  np.testing.assert_allclose(stats[:, :half], want[:, :half], rtol=2e-5, atol=2e-5)
+  scale = np.concatenate([np.full(27, k_rgb), np.full(5, k_features)])
+  seen = want_views > 0
+  want_spread = np.where(seen[:, None], want[:, half:] ** scale, 0.0)     # exp(-var)^k = exp(-k var)
+  np.testing.assert_allclose(stats[:, half:], want_spread, rtol=2e-5, atol=2e-5)
+  plain, _ = lifting.view_statistics(points, jnp.asarray(images), features, world2cam, intrinsics, stride,
+                                     variance_scale=(k_rgb, k_features), remat=remat)
+  np.testing.assert_allclose(stats[:, :3], plain[:, :3], rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(lifting.rgb_variance(stats, n_views, (k_rgb, k_features)),
+                             lifting.rgb_variance(plain, n_views, (k_rgb, k_features)), rtol=1e-4, atol=1e-6)
+  directions = np.random.default_rng(9).normal(size=(48, 3)).astype(np.float32)
+  colors, _ = lifting.direction_weighted_colors(points, directions, jnp.asarray(patches), world2cam, intrinsics,
+                                                6.0, remat=remat)
+  want_colors, _ = lifting.direction_weighted_colors(points, directions, jnp.asarray(images), world2cam,
+                                                     intrinsics, 6.0, remat=remat)
+  np.testing.assert_allclose(colors, want_colors, rtol=1e-5, atol=1e-6)
+  with pytest.raises(ValueError, match=r'patch_colors'):
+    lifting.view_statistics(points, jnp.asarray(patches[..., :4]), features, world2cam, intrinsics, stride)
 
 
 @pytest.mark.parametrize('remat', [True, False])

@@ -107,6 +107,34 @@ def test_variance_contrast_widens_the_gmlp_input_on_both_paths(tiny):
                    variables, batch)
 
 
+def test_patch_colours_widen_the_gmlp_input_on_every_path(tiny):
+  """nerf.patch_radius = 1: every source pixel reads 9 RGB values, so the statistics' colour part grows from 3 + 3
+  to 27 + 27 channels on the voxel, context and ray paths alike (the context CNN's first layer reads them too),
+  the fields hand the patch images to the whole-view rendering, and the original's statistics refuse it."""
+  config, batch = copy.deepcopy(tiny[0]), tiny[1]
+  with config.unlocked():
+    config.nerf.patch_radius = 1
+    config.nerf.context_channels = 4
+  model = train_lib.create_model(config)
+  variables = train_lib.init_variables(config, model, abstract=True)
+  params = variables['params']
+  width = 2 * (27 + 8)
+  assert params['gmlp']['trunk_0']['kernel'].shape[0] == 63 + width + 4
+  assert params['context']['conv_0']['kernel'].shape[-2] == width + 1
+  rngs = {'nerf': jax.random.key(0)}
+  outputs = jax.eval_shape(lambda v, b: model.apply(v, b, train=True, render=True, return_fields=True, rngs=rngs,
+                                                    mutable=['batch_stats'])[0], variables, batch)
+  assert outputs['fields']['images'].shape[-1] == 27
+  assert outputs['nerf']['rgb'].shape[-1] == 3
+  for switch in ('voxel_statistics', 'ray_statistics'):
+    original = copy.deepcopy(config)
+    with original.unlocked():
+      original.model.original[switch] = True
+    with pytest.raises(errors.ConfigError, match='patch_radius=1'):
+      jax.eval_shape(lambda v, b: train_lib.create_model(original).apply(v, b, train=False, render=False),
+                     variables, batch)
+
+
 def _conv(cin, cout, k, bias=False):
   return cin * cout * k ** 3 + (cout if bias else 0)
 

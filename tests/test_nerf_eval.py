@@ -8,6 +8,8 @@ import pytest
 
 from nerfdet_jax import config_utils
 from nerfdet_jax import errors
+from nerfdet_jax import geometry
+from nerfdet_jax import lifting
 from nerfdet_jax import eval_lib
 from nerfdet_jax import novel_views
 from nerfdet_jax import metrics
@@ -138,6 +140,47 @@ def test_view_bounds_on_a_generated_room():
   crop = images[5, 4:-4, 4:-4].astype(np.float64) / 255
   mse = np.mean((crop - crop.reshape(-1, 3).mean(0)) ** 2)
   np.testing.assert_allclose(held['constant_psnr'], -10 * np.log10(mse), rtol=1e-4)
+
+
+def test_patch_variance_is_the_mean_of_the_shifted_pixels_variances():
+  """The lowest-variance bound's patch variance: per pixel of the patch, i.e. the mean over the patch's offsets
+  of the plain colour variance of the sources shifted by that offset (numpy shifts, border pixels repeated); the
+  mean colour is the pixel's own."""
+  settings = synthetic.generator_settings({'synthetic': dict(
+      num_train_scenes=1, num_val_scenes=1, frames_per_scene=8, render_size=(48, 64), min_objects=3,
+      max_objects=4, seed=4)})
+  images, depth, world2cam, intrinsics = _room_views(synthetic.generate_room(settings, 'val', 0), range(8))
+  rgb = jnp.asarray(images[1:], jnp.float32) / 255.0
+  cam2world = geometry.invert_rigid(jnp.asarray(world2cam[0]))
+  pixels = jnp.asarray([[10.0, 12.0], [31.5, 20.0], [50.0, 30.0], [5.0, 40.0]])
+  origins, directions = geometry.pixel_rays(pixels, jnp.asarray(intrinsics[0]), cam2world)
+  points = jnp.concatenate([origins + t * directions for t in (1.5, 3.0)])
+  w2c, intr = jnp.asarray(world2cam[1:]), jnp.asarray(intrinsics[1:])
+  height, width = rgb.shape[1:3]
+  patch_mean, patch_var, patch_views = nerf_bounds.colour_statistics(
+      points, lifting.patch_colors(rgb, 1, 2), w2c, intr)
+  variances = []
+  for dy in (-1, 0, 1):
+    for dx in (-1, 0, 1):
+      rows = np.clip(np.arange(height) + 2 * dy, 0, height - 1)
+      columns = np.clip(np.arange(width) + 2 * dx, 0, width - 1)
+      shifted = np.asarray(rgb)[:, rows][:, :, columns]
+      mean, variance, n_views = nerf_bounds.colour_statistics(points, jnp.asarray(shifted), w2c, intr)
+      variances.append(np.asarray(variance))
+      if (dy, dx) == (0, 0):
+        np.testing.assert_allclose(patch_mean, mean, rtol=1e-6)
+        np.testing.assert_array_equal(patch_views, n_views)
+  assert (np.asarray(patch_views) >= 2).sum() >= 6     # variances of two or more views
+  np.testing.assert_allclose(patch_var, np.mean(variances, axis=0), rtol=1e-3, atol=1e-7)
+  # The bound with patches runs on the same view and scores a depth.
+  kwargs = dict(near=0.2, far=8.0, n_samples=32, margin=4)
+  patched = nerf_bounds.view_bounds(images[0], depth[0], intrinsics[0], world2cam[0], images[1:], world2cam[1:],
+                                    intrinsics[1:], patch_radius=1, **kwargs)
+  plain = nerf_bounds.view_bounds(images[0], depth[0], intrinsics[0], world2cam[0], images[1:], world2cam[1:],
+                                  intrinsics[1:], **kwargs)
+  assert 0 < patched['min_variance_depth_within_0.3m'] <= 1
+  assert patched['min_variance_depth_rmse'] != plain['min_variance_depth_rmse']
+  assert patched['true_depth_psnr'] == plain['true_depth_psnr']
 
 
 @pytest.fixture(scope='module')

@@ -328,7 +328,8 @@ def test_squared_depth_error_scores_the_models_rays_in_both_depth_losses(root):
 
 @pytest.mark.parametrize('variant', [{}, {'nerf.variance_scale': 50.0, 'nerf.alpha_spacing': True,
                                           'nerf.density_activation': 'softplus', 'nerf.density_bias': -1.0,
-                                          'nerf.rgb_variance_scale': 200.0}])
+                                          'nerf.rgb_variance_scale': 200.0},
+                                     {'nerf.patch_radius': 1, 'nerf.patch_step': 2}])
 def test_model_alpha_is_voxel_opacity_recomputed_outside(root, variant):
   config = _tiny(root, **variant)
   n, m = config.nerf, config.model
@@ -347,9 +348,13 @@ def test_model_alpha_is_voxel_opacity_recomputed_outside(root, variant):
   spacing = float(np.mean(m.voxel_size)) if n.alpha_spacing else None
   # The colours' own k when set: (k_rgb, k_features).
   scale = (n.rgb_variance_scale, n.variance_scale) if n.rgb_variance_scale > 0 else n.variance_scale
+  images = batch['images'][0].astype(jnp.float32) / 255.0
+  if n.patch_radius > 0:
+    # The statistics read each pixel's patch (lifting.patch_colors, tested against a pixel loop).
+    images = lifting.patch_colors(images, n.patch_radius, n.patch_step)
   alpha, _ = jax.jit(lambda f: lifting.voxel_opacity(
-      density, points, batch['images'][0].astype(jnp.float32) / 255.0, f, batch['world2cam'][0],
-      batch['intrinsics'][0], m.feature_stride, variance_scale=scale, spacing=spacing))(mapped)
+      density, points, images, f, batch['world2cam'][0], batch['intrinsics'][0], m.feature_stride,
+      variance_scale=scale, spacing=spacing))(mapped)
   # Float32 rounding of two differently fused programs; a replaced or mis-wired opacity differs by O(0.1).
   np.testing.assert_allclose(np.asarray(outputs['alpha'][0]), np.asarray(alpha), rtol=1e-3, atol=1e-4)
   seen = np.asarray(outputs['count'][0]) > 0

@@ -67,34 +67,40 @@ def main(argv):
   if context_net is not None:
     # The convolutions' parameters do not depend on the lattice's size: one point initialises them.
     params['context'] = context_net.init(
-        context_key, jnp.zeros((1, 1, 1, gmlp_lib.context_input_width(3)), jnp.float32))['params']
+        context_key, jnp.zeros((1, 1, 1, gmlp_lib.context_input_width(3, gmlp_lib.color_channels(n))),
+                               jnp.float32))['params']
   tx = optax.adam(config.optim.lr)
   opt_state = tx.init(params)
 
-  def field(p, batch, images):
+  def field(p, batch, images, features):
     """The field of one scene: the G-MLP and, with config.nerf.context_channels > 0, the scene's context."""
     fn = functools.partial(gmlp_lib.field_fn, mlp, p['gmlp'])
     if context_net is None:
       return fn
     points, lower, spacing = gmlp_lib.context_lattice(batch['origin'], m.n_voxels, m.voxel_size,
                                                       n.context_subdivision)
-    grid = gmlp_lib.context_inputs(points, images, pooled(images, stride), batch['world2cam'],
+    grid = gmlp_lib.context_inputs(points, images, features, batch['world2cam'],
                                    batch['intrinsics'], stride, gmlp_lib.variance_scales(n))
     return gmlp_lib.with_context(fn, context_net.apply({'params': p['context']}, grid), lower, spacing)
+  def source_inputs(batch):
+    """(the colours the statistics read: RGB or nerf.patch_radius's patches, the pooled RGB 'features')."""
+    rgb = batch['images'].astype(jnp.float32) / 255.0
+    return gmlp_lib.statistics_images(n, rgb), pooled(rgb, stride)
+
   fine = lambda key, rays: (jnp.sort(jax.random.uniform(key, (rays, n.n_importance)), axis=-1)
                             if n.n_importance > 0 else None)
 
   @jax.jit
   def step(params, opt_state, batch, key):
     ray_key, sample_key, fine_key = jax.random.split(key, 3)
-    images = batch['images'].astype(jnp.float32) / 255.0
+    images, features = source_inputs(batch)
     rays = rendering.draw_rays(ray_key, batch['target_images'], batch['target_intrinsics'],
                                batch['target_world2cam'], n.n_rays, n.margin)
     t = rendering.stratified_samples(sample_key, n.n_samples, n.near, n.far, batch_shape=(n.n_rays,))
 
     def loss_fn(p):
-      out = rendering.render_rays(field(p, batch, images), rays['origins'], rays['directions'], t, images,
-                                  pooled(images, stride), batch['world2cam'], batch['intrinsics'], stride,
+      out = rendering.render_rays(field(p, batch, images, features), rays['origins'], rays['directions'], t,
+                                  images, features, batch['world2cam'], batch['intrinsics'], stride,
                                   n.min_views, n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
                                   spacing=n.alpha_spacing, fine_u=fine(fine_key, n.n_rays),
                                   contrast_radius=n.contrast_radius,
@@ -108,11 +114,11 @@ def main(argv):
 
   @jax.jit
   def render(params, batch):
-    images = batch['images'].astype(jnp.float32) / 255.0
+    images, features = source_inputs(batch)
     return rendering.render_image(
-        field(params, batch, images), batch['target_intrinsics'][0], batch['target_world2cam'][0],
+        field(params, batch, images, features), batch['target_intrinsics'][0], batch['target_world2cam'][0],
         config.data.image_size,
-        n.near, n.far, n.n_samples, images, pooled(images, stride), batch['world2cam'], batch['intrinsics'],
+        n.near, n.far, n.n_samples, images, features, batch['world2cam'], batch['intrinsics'],
         stride, n.render_chunk, margin=n.margin, min_views=n.min_views,
         min_observed_samples=n.min_observed_samples, variance_scale=gmlp_lib.variance_scales(n),
         spacing=n.alpha_spacing, n_importance=n.n_importance, contrast_radius=n.contrast_radius,

@@ -9,7 +9,8 @@ mean colour at the true surface, the lowest-variance sample of each ray, the ima
 JSON line per scene and the means over scenes. --sources=N keeps the first N source views (e.g. the training
 draw's 10) instead of all of them; --samples=N samples the rays of the lowest-variance bound N times in [near, far].
 The lowest-variance depth is also scored apart on the foreground (pixels more than 0.5 m in front of their row's
-median depth: the furniture before the walls) and the background.
+median depth: the furniture before the walls) and the background. With --config.nerf.patch_radius=R (and
+--config.nerf.patch_step) it compares the sources' patches around each projection instead of single pixels.
 """
 
 import json
@@ -53,7 +54,8 @@ def main(argv):
           scene['target_world2cam'][view], scene['images'][keep], scene['world2cam'][keep],
           scene['intrinsics'][keep], near=n.near, far=n.far,
           n_samples=_SAMPLES.value or n.n_samples, margin=n.margin,
-          min_views=n.min_views, color_sharpness=novel_views.render_color_sharpness(config))
+          min_views=n.min_views, color_sharpness=novel_views.render_color_sharpness(config),
+          patch_radius=n.patch_radius, patch_step=n.patch_step)
       record = {'scene_id': str(scene['scene_id']), 'view': view, **{k: round(v, 4) for k, v in record.items()}}
       print(json.dumps(record), flush=True)
       records.append(record)
@@ -62,7 +64,8 @@ def main(argv):
   per_view = [{k: v for k, v in r.items() if k != 'view'} for r in records]
   means = {k: round(v, 4) for k, v in metrics.mean_records(per_view).items()}
   summary = {'data_root': str(config.data.root), 'split': _SPLIT.value or config.data.val_split,
-             'scenes': len({r['scene_id'] for r in records}), 'sources': _SOURCES.value, 'mean': means}
+             'scenes': len({r['scene_id'] for r in records}), 'sources': _SOURCES.value,
+             'patch_radius': int(n.patch_radius), 'patch_step': int(n.patch_step), 'mean': means}
   print(json.dumps(summary))
   if _OUT.value:
     files.write_json_atomic(_OUT.value, {'records': records, **summary})

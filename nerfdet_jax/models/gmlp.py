@@ -263,12 +263,24 @@ def input_width(nerf: ml_collections.ConfigDict, feature_channels: int) -> int:
   feature channels (the model's mapped features, the field probe's pooled colours): [rgb mean, feature mean, rgb
   exp(-var), feature exp(-var)], with `nerf.contrast_radius` > 0 the variance contrast, and with
   `nerf.context_channels` > 0 the context volume's channels."""
-  return lifting.statistics_width(feature_channels, nerf.contrast_radius) + max(int(nerf.context_channels), 0)
+  return (lifting.statistics_width(feature_channels, nerf.contrast_radius, color_channels(nerf))
+          + max(int(nerf.context_channels), 0))
 
 
-def context_input_width(feature_channels: int) -> int:
+def color_channels(nerf: ml_collections.ConfigDict) -> int:
+  """Colour channels per source pixel that the statistics read: RGB, or `nerf.patch_radius`'s patch of it."""
+  return lifting.patch_channels(int(nerf.patch_radius))
+
+
+def statistics_images(nerf: ml_collections.ConfigDict, images: Array) -> Array:
+  """The source images [..., H, W, 3] as the statistics read them: `lifting.patch_colors` with
+  `nerf.patch_radius` and `nerf.patch_step` (radius 0: the images)."""
+  return lifting.patch_colors(images, int(nerf.patch_radius), int(nerf.patch_step))
+
+
+def context_input_width(feature_channels: int, color_channels: int = 3) -> int:
   """Channels of the context CNN's input: the view statistics and the observed share of the views."""
-  return lifting.statistics_width(feature_channels) + 1
+  return lifting.statistics_width(feature_channels, color_channels=color_channels) + 1
 
 
 def scene_field_fn(nerf: ml_collections.ConfigDict, fields: dict[str, Any], scene: int = 0):

@@ -214,6 +214,10 @@ class NeRFDet(nn.Module):
         raise errors.ConfigError(
             f'config.nerf.color_sharpness={n.color_sharpness} weights the sources of lifting.view_statistics; '
             'set it to 0 with config.model.original.ray_statistics.')
+      if n.patch_radius > 0 and (original.voxel_statistics or original.ray_statistics):
+        raise errors.ConfigError(
+            f'config.nerf.patch_radius={n.patch_radius} reads the statistics of lifting.view_statistics; '
+            'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
       if n.view_depth_scale > 0 and (original.voxel_statistics or original.ray_statistics):
         raise errors.ConfigError(
             f'config.nerf.view_depth_scale={n.view_depth_scale} reads the statistics of lifting.view_statistics; '
@@ -232,7 +236,8 @@ class NeRFDet(nn.Module):
         raw_depth = nn.Dense(1, kernel_init=nn.initializers.zeros, name='view_depth')(
             scaled_gradient(p2, n.feature_grad_scale))
         mapped = jnp.concatenate([mapped, view_depth_map(raw_depth, n.near)], axis=-1)
-      rgb01 = colors
+      # The colours the statistics read: the sources' RGB, or with nerf.patch_radius > 0 each pixel's patch.
+      rgb01 = gmlp_lib.statistics_images(n, colors)
       # The features the ray samples read: the original slices P2 to the unpadded image first.
       ray_mapped = (mapped[:, :, :hw[0] // stride, :hw[1] // stride] if original.ray_statistics else mapped)
       # One submodule, one parameter tree for both paths (the voxel opacity and the rays), which apply the tree
