@@ -4,7 +4,8 @@
       [--config.nerf.color_mode=mlp] [--config.nerf.density_activation=relu] ...
 
 No backbone: the "features" are the source images average-pooled to the feature stride (3 channels), so the
-G-MLP sees [mean RGB, mean pooled RGB, exp(-k var) of both] and the PE of the point. The field (GeometryMLP with
+G-MLP sees [mean RGB, mean pooled RGB, exp(-k var) of both] and the PE of the point (with config.nerf.patch_radius
+> 0 the sources' patches in the place of their RGB; the features stay the pooled RGB). The field (GeometryMLP with
 config.nerf's width, encodings, density activation / bias and colour mode, and with config.nerf.context_channels
 > 0 the context CNN over the same statistics on the lattice of config.model's grid) is trained with Adam
 (config.optim.lr) on the photometric loss (config.nerf.photometric_loss) of config.nerf.n_rays rays per training
@@ -82,6 +83,7 @@ def main(argv):
     grid = gmlp_lib.context_inputs(points, images, features, batch['world2cam'],
                                    batch['intrinsics'], stride, gmlp_lib.variance_scales(n))
     return gmlp_lib.with_context(fn, context_net.apply({'params': p['context']}, grid), lower, spacing)
+
   def source_inputs(batch):
     """(the colours the statistics read: RGB or nerf.patch_radius's patches, the pooled RGB 'features')."""
     rgb = batch['images'].astype(jnp.float32) / 255.0
