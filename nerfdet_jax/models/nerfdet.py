@@ -206,22 +206,16 @@ class NeRFDet(nn.Module):
     # vmapped beside each scene's views; `in_context` (below) appends the context to the G-MLP's statistics.
     scene_context, context_spacing = (), None
     if self.uses_gmlp():
-      if n.contrast_radius > 0 and (original.voxel_statistics or original.ray_statistics):
-        raise errors.ConfigError(
-            f'config.nerf.contrast_radius={n.contrast_radius} reads the statistics of lifting.view_statistics; '
-            'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
+      # The switches that change what lifting.view_statistics computes, which the original's statistics replace.
+      for name in ('contrast_radius', 'patch_radius', 'view_depth_scale'):
+        if n[name] > 0 and (original.voxel_statistics or original.ray_statistics):
+          raise errors.ConfigError(
+              f'config.nerf.{name}={n[name]} reads the statistics of lifting.view_statistics; '
+              'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
       if gmlp_lib.color_sharpness(n) > 0 and original.ray_statistics:
         raise errors.ConfigError(
             f'config.nerf.color_sharpness={n.color_sharpness} weights the sources of lifting.view_statistics; '
             'set it to 0 with config.model.original.ray_statistics.')
-      if n.patch_radius > 0 and (original.voxel_statistics or original.ray_statistics):
-        raise errors.ConfigError(
-            f'config.nerf.patch_radius={n.patch_radius} reads the statistics of lifting.view_statistics; '
-            'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
-      if n.view_depth_scale > 0 and (original.voxel_statistics or original.ray_statistics):
-        raise errors.ConfigError(
-            f'config.nerf.view_depth_scale={n.view_depth_scale} reads the statistics of lifting.view_statistics; '
-            'set it to 0 with config.model.original.voxel_statistics / ray_statistics.')
       # The G-MLP's paths (rays, opacity) train the 2D network through the mapped features, scaled.
       if n.feature_channels > 0:
         mapping = nn.Dense(n.feature_channels, name='mapping')
