@@ -135,6 +135,19 @@ def test_patch_colours_widen_the_gmlp_input_on_every_path(tiny):
                      variables, batch)
 
 
+@pytest.mark.parametrize('name, value', [('contrast_radius', 1), ('patch_radius', 1), ('view_depth_scale', 0.5)])
+def test_the_original_statistics_refuse_the_switches_that_change_them(tiny, name, value):
+  """Each switch that changes what lifting.view_statistics computes is refused beside the original's statistics,
+  naming the field and its value."""
+  config, batch = copy.deepcopy(tiny[0]), tiny[1]
+  with config.unlocked():
+    config.nerf[name] = value
+    config.model.original.voxel_statistics = True
+  with pytest.raises(errors.ConfigError, match=f'config.nerf.{name}={value} reads the statistics'):
+    jax.eval_shape(lambda b: train_lib.create_model(config).init(
+        {'params': jax.random.key(0), 'nerf': jax.random.key(1)}, b, train=False, render=False), batch)
+
+
 def _conv(cin, cout, k, bias=False):
   return cin * cout * k ** 3 + (cout if bias else 0)
 
